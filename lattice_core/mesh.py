@@ -1,0 +1,202 @@
+"""The Lattice mesh: a coarse polygon control mesh plus rounding weights."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from functools import cached_property
+
+import numpy as np
+
+from lattice_core.topology import LatticeMeshError, Topology, _frozen, build_topology
+
+EdgeWeights = np.ndarray | Mapping[tuple[int, int], float] | None
+
+
+class LatticeMesh:
+    """A coarse polygon mesh with per-vertex and per-edge rounding weights.
+
+    Args:
+        vertices: (V, 3) float64 positions (any finite values; units are the model's, usually mm).
+        faces: faces of any size >= 3 as a sequence of index lists, an (F, k) int array, an
+            ``(offsets, indices)`` CSR pair, or an already built :class:`Topology`.
+        vertex_weights: (V,) rounding weights in [0, 1]; default 1 (fully rounded). 0 keeps the
+            surface at the polygon mesh around that vertex.
+        edge_weights: (E,) weights aligned with :attr:`edges`, or a mapping ``{(a, b): w}`` over
+            some edges (others default to 1). 0 makes the edge a crease.
+        fix_orientation: re-orient faces consistently instead of rejecting inconsistent input.
+
+    Raises:
+        LatticeMeshError naming the element at fault (see :func:`build_topology`), for NaN/inf
+        positions, degenerate faces and weights outside [0, 1]. Accepts untrusted input.
+
+    The mesh is immutable: arrays are read-only, and :meth:`with_vertices` / :meth:`with_weights`
+    return new meshes that share the topology (no re-validation of connectivity).
+    """
+
+    def __init__(
+        self,
+        vertices: np.ndarray | Sequence[Sequence[float]],
+        faces: Sequence[Sequence[int]] | np.ndarray | tuple[np.ndarray, np.ndarray] | Topology,
+        vertex_weights: np.ndarray | Sequence[float] | None = None,
+        edge_weights: EdgeWeights = None,
+        *,
+        fix_orientation: bool = False,
+    ) -> None:
+        vertices = _check_vertices(vertices)
+        if isinstance(faces, Topology):
+            if faces.n_vertices != len(vertices):
+                raise LatticeMeshError(
+                    f"topology has {faces.n_vertices} vertices but {len(vertices)} positions given"
+                )
+            topology = faces
+        else:
+            topology = build_topology(faces, len(vertices), fix_orientation=fix_orientation)
+        self.topology = topology
+        self.vertices = _frozen(vertices)
+        self.vertex_weights = _frozen(_check_vertex_weights(vertex_weights, len(vertices)))
+        self.edge_weights = _frozen(_check_edge_weights(edge_weights, topology))
+        _check_degenerate_faces(self.vertices, topology)
+
+    # -- views ------------------------------------------------------------------------------
+    @property
+    def n_vertices(self) -> int:
+        return self.topology.n_vertices
+
+    @property
+    def n_faces(self) -> int:
+        return self.topology.n_faces
+
+    @property
+    def n_edges(self) -> int:
+        return self.topology.n_edges
+
+    @property
+    def faces(self) -> list[np.ndarray]:
+        """Faces as a list of (k,) vertex index arrays."""
+        return self.topology.faces()
+
+    @property
+    def edges(self) -> np.ndarray:
+        """(E, 2) undirected edges (a < b), sorted; aligned with :attr:`edge_weights`."""
+        return self.topology.edges
+
+    @cached_property
+    def bounding_box(self) -> np.ndarray:
+        """(2, 3) min and max corner."""
+        return _frozen(np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)]))
+
+    @property
+    def diagonal(self) -> float:
+        lo, hi = self.bounding_box
+        return float(np.linalg.norm(hi - lo))
+
+    def edge_index(self, a: int, b: int) -> int:
+        """Index into :attr:`edges` of the undirected edge {a, b}; LatticeMeshError if absent."""
+        return _edge_ids(self.topology, np.array([[a, b]], dtype=np.int64))[0]
+
+    # -- derived meshes ----------------------------------------------------------------------
+    def with_vertices(self, vertices: np.ndarray) -> LatticeMesh:
+        """Same topology and weights, new positions."""
+        return LatticeMesh(vertices, self.topology, self.vertex_weights, self.edge_weights)
+
+    def with_weights(
+        self,
+        vertex_weights: np.ndarray | Sequence[float] | None = None,
+        edge_weights: EdgeWeights = None,
+    ) -> LatticeMesh:
+        """Same topology and positions; weights not given are kept."""
+        vw = self.vertex_weights if vertex_weights is None else vertex_weights
+        ew = self.edge_weights if edge_weights is None else edge_weights
+        return LatticeMesh(self.vertices, self.topology, vw, ew)
+
+    def __repr__(self) -> str:
+        sizes = np.bincount(self.topology.face_sizes)
+        counts = ", ".join(f"{n}-gons: {c}" for n, c in enumerate(sizes) if c)
+        return f"LatticeMesh(V={self.n_vertices}, F={self.n_faces}, E={self.n_edges}; {counts})"
+
+
+def _check_vertices(vertices) -> np.ndarray:
+    try:
+        array = np.array(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise LatticeMeshError(f"vertices are not numeric: {exc}") from exc
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise LatticeMeshError(f"vertices must have shape (V, 3), got {array.shape}")
+    bad = np.flatnonzero(~np.isfinite(array).all(axis=1))
+    if len(bad):
+        raise LatticeMeshError(f"vertex {bad[0]} is not finite: {array[bad[0]].tolist()}")
+    return array
+
+
+def _check_vertex_weights(weights, n_vertices: int) -> np.ndarray:
+    if weights is None:
+        return np.ones(n_vertices)
+    array = np.array(weights, dtype=np.float64)
+    if array.shape != (n_vertices,):
+        raise LatticeMeshError(f"vertex_weights must have shape ({n_vertices},), got {array.shape}")
+    bad = np.flatnonzero(~((array >= 0) & (array <= 1)))
+    if len(bad):
+        raise LatticeMeshError(f"vertex_weights[{bad[0]}]={array[bad[0]]} is outside [0, 1]")
+    return array
+
+
+def _edge_ids(topology: Topology, pairs: np.ndarray) -> np.ndarray:
+    n = topology.n_vertices
+    lo, hi = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
+    keys = topology.edges[:, 0] * n + topology.edges[:, 1]
+    wanted = lo * n + hi
+    pos = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
+    missing = np.flatnonzero(keys[pos] != wanted)
+    if len(missing):
+        a, b = pairs[missing[0]]
+        raise LatticeMeshError(f"edge ({a}, {b}) is not an edge of the mesh")
+    return pos
+
+
+def _check_edge_weights(weights: EdgeWeights, topology: Topology) -> np.ndarray:
+    n_edges = topology.n_edges
+    if weights is None:
+        return np.ones(n_edges)
+    if isinstance(weights, Mapping):
+        array = np.ones(n_edges)
+        if weights:
+            try:
+                pairs = np.array([[int(a), int(b)] for a, b in weights], dtype=np.int64)
+            except (TypeError, ValueError) as exc:
+                raise LatticeMeshError("edge_weights keys must be (a, b) vertex pairs") from exc
+            values = np.array(list(weights.values()), dtype=np.float64)
+            array[_edge_ids(topology, pairs)] = values
+            bad = np.flatnonzero(~((values >= 0) & (values <= 1)))
+            if len(bad):
+                a, b = pairs[bad[0]]
+                raise LatticeMeshError(
+                    f"edge_weights[({a}, {b})]={values[bad[0]]} is outside [0, 1]"
+                )
+        return array
+    array = np.array(weights, dtype=np.float64)
+    if array.shape != (n_edges,):
+        raise LatticeMeshError(f"edge_weights must have shape ({n_edges},), got {array.shape}")
+    bad = np.flatnonzero(~((array >= 0) & (array <= 1)))
+    if len(bad):
+        a, b = topology.edges[bad[0]]
+        raise LatticeMeshError(
+            f"edge_weights[{bad[0]}] (edge ({a}, {b}))={array[bad[0]]} is outside [0, 1]"
+        )
+    return array
+
+
+def _check_degenerate_faces(vertices: np.ndarray, topology: Topology) -> None:
+    """Reject faces whose vector area vanishes (collinear or coincident corners)."""
+    anchor = vertices[topology.indices[topology.offsets[topology.he_face]]]
+    src = vertices[topology.he_src] - anchor
+    dst = vertices[topology.he_dst] - anchor
+    area2 = np.zeros((topology.n_faces, 3))
+    np.add.at(area2, topology.he_face, np.cross(src, dst))
+    area = np.linalg.norm(area2, axis=1)
+    edge_len = np.linalg.norm(dst - src, axis=1)
+    longest = np.zeros(topology.n_faces)
+    np.maximum.at(longest, topology.he_face, edge_len)
+    bad = np.flatnonzero(area <= 1e-12 * np.maximum(longest, 1e-300) ** 2)
+    if len(bad):
+        face = topology.indices[topology.offsets[bad[0]] : topology.offsets[bad[0] + 1]]
+        raise LatticeMeshError(f"face {bad[0]} {face.tolist()} is degenerate (zero area)")
