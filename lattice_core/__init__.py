@@ -1,6 +1,23 @@
 """Lattice core: coarse polygon meshes with rounding weights, rounded into smooth surfaces."""
 
+from lattice_core.fit import PreparedFit, fit_samples, prepare_fit
+from lattice_core.inverse import InverseRounding, inverse_round
 from lattice_core.mesh import LatticeMesh
+from lattice_core.surface import LatticeSurface, Projection, TriangleMesh, round_mesh
 from lattice_core.topology import LatticeMeshError, Topology, build_topology
 
-__all__ = ["LatticeMesh", "LatticeMeshError", "Topology", "build_topology"]
+__all__ = [
+    "InverseRounding",
+    "LatticeMesh",
+    "LatticeMeshError",
+    "LatticeSurface",
+    "PreparedFit",
+    "Projection",
+    "Topology",
+    "TriangleMesh",
+    "build_topology",
+    "fit_samples",
+    "inverse_round",
+    "prepare_fit",
+    "round_mesh",
+]

@@ -142,7 +142,7 @@ class Topology:
         return int(connected_components(graph, directed=False)[0])
 
     def boundary_loops(self) -> list[np.ndarray]:
-        """Boundary loops as vertex index arrays, each in the direction of its boundary half-edges."""
+        """Boundary loops as vertex index arrays, in the direction of their boundary half-edges."""
         boundary = np.flatnonzero(self.he_twin < 0)
         if len(boundary) == 0:
             return []

@@ -1,0 +1,416 @@
+"""Rounding: the linear construction from a Lattice mesh to Gregory sub-patch control points.
+
+This is section 2 of ``lattice-surface.md``: one Doo-Sabin corner-point step with rounding weights
+(the refined mesh "M1"), a ghost ring on M1's boundary, exact Doo-Sabin limit points and tangent
+planes at M1 face centroids, one shared cubic per M1 edge, and one bicubic Gregory sub-patch per
+non-ghost M1 vertex with the Loop-Schaefer-Ni-Castano G1 face points.
+
+For fixed topology and weights every quantity is a fixed linear combination of the lattice
+vertices, so the whole construction is built once as sparse matrices (:class:`RoundingStencil`)
+and positions only flow through them. Every row sums to one (affine invariance).
+
+M1 vertex numbering: corner points q_{f,v} take the id of the lattice half-edge leaving v in f
+(0..H-1); each cut half-edge c (boundary or crease, in increasing half-edge order) adds two
+boundary points, beta near its source (H + 2r) and near its target (H + 2r + 1); ghost vertices
+follow, one per M1 boundary vertex.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+from lattice_core.gregory import SLOT_F00_U, SLOT_F03_U, SLOT_F30_U, SLOT_F33_U, slot
+from lattice_core.mesh import LatticeMesh
+from lattice_core.topology import LatticeMeshError, Topology, build_topology
+
+
+@dataclass(frozen=True, eq=False)
+class RoundingStencil:
+    """Sparse linear maps from lattice vertex positions (V, 3) to everything the surface needs.
+
+    Attributes:
+        control: (20 P, V) CSR; rows 20 p .. 20 p + 19 are sub-patch p's control points in
+            :mod:`lattice_core.gregory` slot order.
+        m1_point: (nM1, V) CSR; the M1 vertices (ghosts included) from the lattice vertices.
+        centroid: (F1, V) CSR; M1 face centroids (exact limit points).
+        fourier_cos, fourier_sin: (F1, V) CSR; the Fourier tangents T1, T2 of each M1 face, whose
+            cross product is the exact limit normal there.
+        vertex_point: (V, V) CSR; R with P0 = R @ X, where each lattice vertex lands.
+        patch_faces: (P, 4) M1 faces at the sub-patch corners (0,0), (1,0), (1,1), (0,1).
+        patch_edges: (P, 4) M1 edges of the sides v=0, u=1, v=1, u=0.
+        patch_vertex: (P,) M1 vertex of each sub-patch.
+        patch_lattice_face: (P,) lattice face each sub-patch belongs to.
+        m1: topology of M1 with its ghost ring.
+        n_real_m1_faces: M1 faces before the ghost quads (ids >= it are ghosts).
+        ghost_key: (F1,) canonical id of each ghost face (shared by the two sheets of a crease),
+            -1 for real faces.
+        vertex_key_of_m1: (nM1,) canonical id of M1 boundary points (lattice edge, endpoint),
+            -1 elsewhere.
+    """
+
+    control: sp.csr_matrix
+    m1_point: sp.csr_matrix
+    centroid: sp.csr_matrix
+    fourier_cos: sp.csr_matrix
+    fourier_sin: sp.csr_matrix
+    vertex_point: sp.csr_matrix
+    patch_faces: np.ndarray
+    patch_edges: np.ndarray
+    patch_vertex: np.ndarray
+    patch_lattice_face: np.ndarray
+    m1: Topology
+    n_real_m1_faces: int
+    ghost_key: np.ndarray
+    vertex_key_of_m1: np.ndarray
+
+    @property
+    def n_patches(self) -> int:
+        return len(self.patch_vertex)
+
+    @cached_property
+    def m1_face_sizes(self) -> np.ndarray:
+        return self.m1.face_sizes
+
+
+def _coo(rows, cols, vals, shape) -> sp.csr_matrix:
+    return sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape
+    )
+
+
+def ds_alpha(n: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Doo-Sabin mask alpha^(n)_k (design note 1.1)."""
+    n = np.asarray(n, dtype=np.float64)
+    return np.where(
+        k == 0, 0.25 + 5.0 / (4.0 * n), (3.0 + 2.0 * np.cos(2 * np.pi * k / n)) / (4 * n)
+    )
+
+
+def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
+    """Build the rounding stencil of a Lattice mesh (cost O(sum of squared face sizes))."""
+    top = mesh.topology
+    nv, H = top.n_vertices, top.n_halfedges
+    _reject_interior_valence_two(top)
+    w_v = mesh.vertex_weights
+    w_e = mesh.edge_weights
+    cut_edge = top.edge_boundary | (w_e == 0)
+    cut_count = np.bincount(top.edges[cut_edge].ravel(), minlength=nv)
+    corner_vertex = (cut_count >= 3) | (w_v == 0)
+
+    # ---- level-1 points -----------------------------------------------------------------
+    he = np.arange(H)
+    sizes = top.face_sizes[top.he_face]
+    start = top.offsets[top.he_face]
+    rep = np.repeat(he, sizes)
+    k = np.arange(len(rep)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    target = start[rep] + (top.he_corner[rep] + k) % sizes[rep]
+    alpha = ds_alpha(sizes[rep], k)
+
+    src, nxt, prv = top.he_src, top.he_dst, top.he_src[top.he_prev]
+    edge_a, edge_b = top.he_edge[top.he_prev], top.he_edge
+    wp = np.where(cut_edge, 1.0, w_e)
+    s = 0.5 * w_v[src] * wp[edge_a]
+    t = 0.5 * w_v[src] * wp[edge_b]
+    c_self = (1 - s) * (1 - t) + 0.5 * s * (1 - t) + 0.5 * (1 - s) * t - 2 * s * t
+    c_next = 0.5 * s * (1 - t) - 0.5 * s * t
+    c_prev = 0.5 * (1 - s) * t - 0.5 * s * t
+    c_ds = 4 * s * t
+
+    cut_he = np.flatnonzero(cut_edge[top.he_edge])
+    n_cut = len(cut_he)
+    beta_src = H + 2 * np.arange(n_cut)
+    beta_dst = beta_src + 1
+    tau = np.where(corner_vertex, 0.0, w_v / 4.0)
+    a, b = top.he_src[cut_he], top.he_dst[cut_he]
+    n_points = H + 2 * n_cut
+    w1 = _coo(
+        [he, he, he, rep, beta_src, beta_src, beta_dst, beta_dst],
+        [src, nxt, prv, top.indices[target], a, b, b, a],
+        [c_self, c_next, c_prev, c_ds[rep] * alpha, 1 - tau[a], tau[a], 1 - tau[b], tau[b]],
+        (n_points, nv),
+    )
+    beta_of = np.full(H, -1)
+    beta_of[cut_he] = np.arange(n_cut)
+
+    # ---- M1 faces -------------------------------------------------------------------------
+    face_lists: list[np.ndarray] = []
+    face_sizes: list[np.ndarray] = []
+    # F-faces: the corner points of each lattice face, in face order.
+    face_lists.append(he)
+    face_sizes.append(top.face_sizes)
+    # E-faces of uncut edges (once per edge, from the half-edge with the smaller id).
+    tw = top.he_twin
+    uncut = np.flatnonzero((tw > he) & ~cut_edge[top.he_edge])
+    face_lists.append(np.stack([top.he_next[uncut], uncut, top.he_next[tw[uncut]], tw[uncut]], 1))
+    face_sizes.append(np.full(len(uncut), 4))
+    # E-faces of cut half-edges.
+    face_lists.append(np.stack([top.he_next[cut_he], cut_he, beta_src, beta_dst], axis=1).ravel())
+    face_sizes.append(np.full(n_cut, 4))
+    # V-faces, one per sector.
+    v_lists, v_sizes, sector_vertex, sector_open = _vertex_faces(top, cut_edge, beta_of, H)
+    face_lists.append(v_lists)
+    face_sizes.append(v_sizes)
+    m1_sizes = np.concatenate(face_sizes)
+    m1_indices = np.concatenate([np.ravel(x) for x in face_lists])
+    n_real_faces = len(m1_sizes)
+    vface_ids = np.arange(n_real_faces - len(v_sizes), n_real_faces)
+
+    # Ghost ring: for every M1 boundary edge a->b, ghost quad (b, a, g_a, g_b) with g_a at a.
+    offsets = np.zeros(n_real_faces + 1, dtype=np.int64)
+    np.cumsum(m1_sizes, out=offsets[1:])
+    real = build_topology((offsets, m1_indices), n_points)
+    bnd = np.flatnonzero(real.he_twin < 0)
+    ghost_of = np.full(n_points, -1)
+    bnd_vertices = real.he_src[bnd]
+    ghost_of[bnd_vertices] = n_points + np.arange(len(bnd))
+    ga, gb = real.he_src[bnd], real.he_dst[bnd]
+    ghost_quads = np.stack([gb, ga, ghost_of[ga], ghost_of[gb]], axis=1).ravel()
+    n_m1 = n_points + len(bnd)
+    all_indices = np.concatenate([m1_indices, ghost_quads])
+    all_offsets = np.concatenate([offsets, offsets[-1] + 4 * np.arange(1, len(bnd) + 1)])
+    m1 = build_topology((all_offsets, all_indices), n_m1)
+    w1_full = sp.vstack([w1, w1[bnd_vertices]]).tocsr()
+
+    # Canonical keys of M1 boundary points: (lattice edge, which endpoint), equal on both sheets.
+    vertex_key = np.full(n_m1, -1, dtype=np.int64)
+    e_cut = top.he_edge[cut_he]
+    vertex_key[beta_src] = 2 * e_cut + (a == top.edges[e_cut, 1])
+    vertex_key[beta_dst] = 2 * e_cut + (b == top.edges[e_cut, 1])
+    ghost_key = np.full(m1.n_faces, -1, dtype=np.int64)
+    # A ghost across the M1 edge between the two betas of one lattice edge is keyed by that edge;
+    # one across a V-face's closing edge (both betas near one lattice vertex) by the vertex, so
+    # that all sheets meeting at a crease corner share it.
+    ka, kb = vertex_key[ga], vertex_key[gb]
+    along_edge = (ka // 2 == kb // 2) & (ka != kb)
+    at_vertex = top.edges[ka // 2, ka % 2]
+    canonical = np.where(along_edge, ka // 2, top.n_edges + at_vertex)
+    _, ghost_key[n_real_faces:] = np.unique(canonical, return_inverse=True)
+
+    # ---- per-M1-face data as matrices over M1 points ---------------------------------------
+    cen_m1, handle_m1, nu_m1, cos_m1, sin_m1 = _face_data(m1)
+
+    # ---- sub-patches ------------------------------------------------------------------------
+    patch_vertex = np.arange(n_points)  # every non-ghost M1 vertex
+    c0 = _first_corner(m1, patch_vertex, n_real_faces)
+    control_m1, patch_faces, patch_edges = _patch_controls(m1, c0)
+    basis_rows = sp.vstack([cen_m1, handle_m1, nu_m1]).tocsr()
+    control = (control_m1 @ basis_rows @ w1_full).tocsr()
+    centroid = (cen_m1 @ w1_full).tocsr()
+
+    # Where lattice vertices land (2.6): V-face centroid, or the crease/boundary point.
+    vertex_point = _vertex_point_rows(
+        top, vface_ids, sector_vertex, sector_open, real, bnd, centroid
+    )
+
+    lattice_face = np.empty(n_points, dtype=np.int64)
+    lattice_face[:H] = top.he_face
+    lattice_face[beta_src] = top.he_face[cut_he]
+    lattice_face[beta_dst] = top.he_face[cut_he]
+    for matrix in (control, centroid, vertex_point):
+        matrix.sort_indices()
+    return RoundingStencil(
+        control=control,
+        m1_point=w1_full,
+        centroid=centroid,
+        fourier_cos=(cos_m1 @ w1_full).tocsr(),
+        fourier_sin=(sin_m1 @ w1_full).tocsr(),
+        vertex_point=vertex_point,
+        patch_faces=patch_faces,
+        patch_edges=patch_edges,
+        patch_vertex=patch_vertex,
+        patch_lattice_face=lattice_face,
+        m1=m1,
+        n_real_m1_faces=n_real_faces,
+        ghost_key=ghost_key,
+        vertex_key_of_m1=vertex_key,
+    )
+
+
+def _reject_interior_valence_two(top: Topology) -> None:
+    faces_at = np.bincount(top.he_src, minlength=top.n_vertices)
+    bad = np.flatnonzero((faces_at < 3) & ~top.vertex_boundary)
+    if len(bad):
+        raise LatticeMeshError(
+            f"vertex {bad[0]} is interior with only {faces_at[bad[0]]} faces around it; "
+            "rounding needs at least 3"
+        )
+
+
+def _vertex_faces(top: Topology, cut_edge, beta_of, H):
+    """V-faces: corner points around each vertex sector in ccw order, betas closing open ones.
+
+    Returns (flat M1 indices, sizes, vertex of each sector, whether the sector is open).
+    """
+    # Corner c (half-edge leaving v) is followed ccw by twin(prev(c)), unless prev(c) is cut.
+    he = np.arange(H)
+    incoming_cut = cut_edge[top.he_edge[top.he_prev]]
+    succ = np.where(incoming_cut, -1, top.he_twin[top.he_prev])
+    outgoing_cut = cut_edge[top.he_edge]
+    # Sector starts: corners whose outgoing edge is cut; closed fans start at their first corner.
+    has_cut = np.zeros(top.n_vertices, dtype=bool)
+    has_cut[top.he_src[outgoing_cut]] = True
+    first_corner = np.full(top.n_vertices, H)
+    np.minimum.at(first_corner, top.he_src, he)
+    starts = np.concatenate([he[outgoing_cut], first_corner[~has_cut]])
+    starts.sort()
+    is_open = outgoing_cut[starts]
+    members = [starts]
+    cur = starts.copy()
+    alive = np.ones(len(starts), dtype=bool)
+    while True:
+        nxt = np.where(alive, succ[cur], -1)
+        alive &= (nxt >= 0) & (nxt != starts)
+        if not alive.any():
+            break
+        cur = np.where(alive, nxt, cur)
+        members.append(np.where(alive, cur, -1))
+    table = np.stack(members, axis=1)  # (sectors, max length), -1 padded
+    count = (table >= 0).sum(axis=1)
+    last = table[np.arange(len(starts)), count - 1]
+    open_first = H + 2 * beta_of[np.where(is_open, starts, 0)]
+    open_last = H + 2 * beta_of[np.where(is_open, top.he_prev[last], 0)] + 1
+    lead = np.where(is_open, open_first, -1)[:, None]
+    tail = np.where(is_open, open_last, -1)[:, None]
+    full = np.concatenate([lead, table, tail], axis=1)
+    sizes = (full >= 0).sum(axis=1)
+    return full[full >= 0], sizes, top.he_src[starts], is_open
+
+
+def _face_data(m1: Topology):
+    """Centroid, handle, nu and Fourier-tangent rows of every M1 face, over M1 points."""
+    F, Hm = m1.n_faces, m1.n_halfedges
+    k = m1.face_sizes[m1.he_face].astype(np.float64)
+    he = np.arange(Hm)
+    cen = sp.csr_matrix((1.0 / k, (m1.he_face, m1.he_src)), shape=(F, m1.n_vertices))
+    # Edge midpoints mu_h = (y_h + y_next)/2 per half-edge.
+    mid = _coo([he, he], [m1.he_src, m1.he_dst], [np.full(Hm, 0.5)] * 2, (Hm, m1.n_vertices))
+    # Handle h_j = (2/k) sum_l cos(2 pi (l - j)/k) (mu_l - c); sum of the cosine weights is 0 so
+    # the centroid term vanishes except for k <= 2 (never present).
+    sizes = m1.face_sizes[m1.he_face]
+    rep = np.repeat(he, sizes)
+    off = np.arange(len(rep)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    start = m1.offsets[m1.he_face]
+    other = start[rep] + (m1.he_corner[rep] + off) % sizes[rep]
+    weight = (2.0 / sizes[rep]) * np.cos(2 * np.pi * off / sizes[rep])
+    mix = sp.csr_matrix((weight, (rep, other)), shape=(Hm, Hm))
+    handle = (mix @ mid - sp.diags(np.asarray(mix.sum(axis=1)).ravel()) @ cen[m1.he_face]).tocsr()
+    # nu(z, Phi) = c/9 + 2/9 (mu_z + mu_prev(z)) + 4/9 z
+    nu = (
+        cen[m1.he_face] / 9.0
+        + (2.0 / 9.0) * (mid + mid[m1.he_prev])
+        + sp.csr_matrix((np.full(Hm, 4.0 / 9.0), (he, m1.he_src)), shape=(Hm, m1.n_vertices))
+    ).tocsr()
+    angle = 2 * np.pi * m1.he_corner / k
+    cos_rows = sp.csr_matrix((np.cos(angle), (m1.he_face, m1.he_src)), shape=cen.shape)
+    sin_rows = sp.csr_matrix((np.sin(angle), (m1.he_face, m1.he_src)), shape=cen.shape)
+    return cen, handle, nu, cos_rows, sin_rows
+
+
+def _first_corner(m1: Topology, vertices: np.ndarray, n_real_faces: int) -> np.ndarray:
+    """Half-edge leaving each patch vertex in its face Phi_0.
+
+    Corner points (ids < H) start in their F-face, so the sub-patch corner (0,0) is the lattice
+    face centre; boundary points start in their (real) E-face.
+    """
+    he = np.arange(m1.n_halfedges)
+    key = np.where(m1.he_face < n_real_faces, m1.he_face, m1.n_faces + m1.he_face)
+    best = np.full(m1.n_vertices, np.iinfo(np.int64).max)
+    np.minimum.at(best, m1.he_src, key * m1.n_halfedges + he)
+    return best[vertices] % m1.n_halfedges
+
+
+def _patch_controls(m1: Topology, c0: np.ndarray):
+    """Sparse (20 P, F1 + 2 H1) map from [centroids; handles; nus] to control points."""
+    F, Hm = m1.n_faces, m1.n_halfedges
+    P = len(c0)
+    nxt, prv, tw = m1.he_next, m1.he_prev, m1.he_twin
+    c = [c0]
+    for _ in range(3):
+        c.append(tw[prv[c[-1]]])
+    if np.any(np.stack(c) < 0) or np.any(tw[prv[c[3]]] != c0):
+        raise AssertionError("M1 vertex without four faces: ghost ring is broken")
+    face = [m1.he_face[ci] for ci in c]
+    size = [m1.face_sizes[fi].astype(np.float64) for fi in face]
+    cosk = [np.cos(2 * np.pi / s) for s in size]
+
+    rows, cols, vals = [], [], []
+    base = 20 * np.arange(P)
+
+    def add(target_slot, terms):
+        for col, coef in terms:
+            rows.append(base + target_slot)
+            cols.append(col)
+            vals.append(np.broadcast_to(coef, (P,)).astype(np.float64))
+
+    def C(f):  # centroid column
+        return f
+
+    def Hc(h):  # handle column
+        return F + h
+
+    def Nc(h):  # nu column
+        return F + Hm + h
+
+    # Boundary points (b_ij): corners and shared-curve handles.
+    corner_terms = {
+        (0, 0): [(C(face[0]), 1.0)],
+        (3, 0): [(C(face[1]), 1.0)],
+        (3, 3): [(C(face[2]), 1.0)],
+        (0, 3): [(C(face[3]), 1.0)],
+        (1, 0): [(C(face[0]), 1.0), (Hc(prv[c[0]]), 2 / 3)],
+        (2, 0): [(C(face[1]), 1.0), (Hc(c[1]), 2 / 3)],
+        (3, 1): [(C(face[1]), 1.0), (Hc(prv[c[1]]), 2 / 3)],
+        (3, 2): [(C(face[2]), 1.0), (Hc(c[2]), 2 / 3)],
+        (1, 3): [(C(face[3]), 1.0), (Hc(c[3]), 2 / 3)],
+        (2, 3): [(C(face[2]), 1.0), (Hc(prv[c[2]]), 2 / 3)],
+        (0, 1): [(C(face[0]), 1.0), (Hc(c[0]), 2 / 3)],
+        (0, 2): [(C(face[3]), 1.0), (Hc(prv[c[3]]), 2 / 3)],
+    }
+    for (i, j), terms in corner_terms.items():
+        add(slot(i, j), terms)
+
+    # Face points: f = e_X (1 - c_Y/3 - 2 c_X/3) + X c_Y/3 + e_Y 2 c_X/3 + (nu_self - nu_other)/2.
+    def face_point(target, X, eX, eY, kx, ky, nu_self, nu_other):
+        terms = []
+        terms += [(col, coef * (1 - cosk[ky] / 3 - 2 * cosk[kx] / 3)) for col, coef in eX]
+        terms += [(col, coef * cosk[ky] / 3) for col, coef in X]
+        terms += [(col, coef * 2 * cosk[kx] / 3) for col, coef in eY]
+        terms += [(Nc(nu_self), 0.5), (Nc(nu_other), -0.5)]
+        add(target, terms)
+
+    b = corner_terms
+    face_point(slot(1, 1), b[0, 0], b[1, 0], b[2, 0], 0, 1, c[0], prv[c[0]])  # f00_v
+    face_point(SLOT_F00_U, b[0, 0], b[0, 1], b[0, 2], 0, 3, c[0], nxt[c[0]])  # f00_u
+    face_point(slot(2, 1), b[3, 0], b[2, 0], b[1, 0], 1, 0, c[1], nxt[c[1]])  # f30_v
+    face_point(SLOT_F30_U, b[3, 0], b[3, 1], b[3, 2], 1, 2, c[1], prv[c[1]])  # f30_u
+    face_point(SLOT_F33_U, b[3, 3], b[3, 2], b[3, 1], 2, 1, c[2], nxt[c[2]])  # f33_u
+    face_point(slot(2, 2), b[3, 3], b[2, 3], b[1, 3], 2, 3, c[2], prv[c[2]])  # f33_v
+    face_point(slot(1, 2), b[0, 3], b[1, 3], b[2, 3], 3, 2, c[3], nxt[c[3]])  # f03_v
+    face_point(SLOT_F03_U, b[0, 3], b[0, 2], b[0, 1], 3, 0, c[3], prv[c[3]])  # f03_u
+
+    control = _coo(rows, cols, vals, (20 * P, F + 2 * Hm))
+    control.sum_duplicates()
+    patch_faces = np.stack(face, axis=1)
+    # Sides v=0, u=1, v=1, u=0 lie over the M1 edges (y, p_0), (y, p_1), (y, p_2), (y, p_3).
+    patch_edges = np.stack([m1.he_edge[prv[ci]] for ci in c], axis=1)
+    return control, patch_faces, patch_edges
+
+
+def _vertex_point_rows(top, vface_ids, sector_vertex, sector_open, m1_real, bnd, centroid):
+    """R: P0 of each lattice vertex as a row over lattice vertices (design note 2.6).
+
+    An uncut vertex lands on its V-face centroid; a boundary, crease or corner vertex on the
+    ghost centroid across the closing edge of its (first) open V-face, the midpoint of its two
+    beta points.
+    """
+    closing_he = m1_real.offsets[vface_ids + 1] - 1  # last corner runs last -> first vertex
+    ghost_face = m1_real.n_faces + np.searchsorted(bnd, closing_he)
+    face = np.where(sector_open, ghost_face, vface_ids)
+    rows = np.full(top.n_vertices, -1)
+    order = np.argsort(sector_vertex, kind="stable")[::-1]  # first sector wins
+    rows[sector_vertex[order]] = face[order]
+    return centroid[rows].tocsr()

@@ -1,0 +1,152 @@
+"""Index-shared tessellation plans: which sub-patch sample becomes which output vertex.
+
+A plan depends only on the rounding stencil (topology and weights) and the tessellation number n,
+never on positions, so it is built once and reused for every frame. Output vertices are keyed as
+in design note 2.8: sub-patch corners by their M1 face, side samples by (M1 edge, index counted from
+the lower-id end face), inner samples by (patch, i, j). Two keyings are built:
+
+* the *split* keying, where the two sheets of a crease have their own vertices (for rendering
+  with the normal jump), and
+* the *welded* keying, where crease and boundary keys are canonical (lattice edge or lattice
+  vertex), so a closed lattice gives a closed 2-manifold triangle mesh.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lattice_core import gregory
+from lattice_core.rounding import RoundingStencil
+
+
+@dataclass(frozen=True, eq=False)
+class TessellationPlan:
+    """Everything tessellation number n needs besides the control points.
+
+    Attributes:
+        n: tessellation number.
+        basis, basis_u, basis_v: ((n+1)^2, 20) Gregory basis on the grid.
+        home_patch, home_sample: (Ns,) where each split vertex is evaluated.
+        split_faces: (T, 3) triangles over split vertices (consistently oriented).
+        weld: (Ns,) welded vertex of each split vertex.
+        n_welded: number of welded vertices.
+        corner_face: (Ns,) M1 face whose centroid the split vertex is, or -1.
+    """
+
+    n: int
+    basis: np.ndarray
+    basis_u: np.ndarray
+    basis_v: np.ndarray
+    home_patch: np.ndarray
+    home_sample: np.ndarray
+    split_faces: np.ndarray
+    weld: np.ndarray
+    n_welded: int
+    corner_face: np.ndarray
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self.weld[self.split_faces]
+
+
+def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
+    if int(n) != n or n < 1:
+        raise ValueError(f"tessellation number n={n!r} must be an integer >= 1")
+    n = int(n)
+    m1 = stencil.m1
+    n_real = stencil.n_real_m1_faces
+    is_ghost_face = np.arange(m1.n_faces) >= n_real
+
+    # Split keying: faces and edges as they are.
+    split_ids = _grid_ids(stencil, n, np.arange(m1.n_faces), np.arange(m1.n_edges))
+    # Welded keying: ghost faces and the boundary curves between two ghost faces by canonical key.
+    face_key = np.where(is_ghost_face, n_real + stencil.ghost_key, np.arange(m1.n_faces))
+    e_faces = _edge_faces(m1)
+    ghost_edge = is_ghost_face[e_faces[:, 0]] & is_ghost_face[e_faces[:, 1]]
+    ends = m1.edges
+    real_end = np.where(ends[:, 0] < len(stencil.patch_vertex), ends[:, 0], ends[:, 1])
+    edge_key = np.arange(m1.n_edges)
+    edge_key[ghost_edge] = m1.n_edges + stencil.vertex_key_of_m1[real_end[ghost_edge]]
+    welded_ids = _grid_ids(stencil, n, face_key, edge_key)
+
+    split_unique, first, split_inverse = np.unique(
+        split_ids.ravel(), return_index=True, return_inverse=True
+    )
+    split = split_inverse.reshape(split_ids.shape)
+    samples = (n + 1) ** 2
+    home_patch, home_sample = np.divmod(first, samples)
+    _, weld_of_sample = np.unique(welded_ids.ravel(), return_inverse=True)
+    weld = np.empty(len(split_unique), dtype=np.int64)
+    weld[split.ravel()] = weld_of_sample
+    corner_face = np.full(len(split_unique), -1, dtype=np.int64)
+    corner_samples = [0, n, samples - 1, samples - 1 - n]  # (0,0), (n,0), (n,n), (0,n)
+    for k, s in enumerate(corner_samples):
+        corner_face[split[:, s]] = stencil.patch_faces[:, k]
+
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="xy")
+    s00 = (j * (n + 1) + i).ravel()
+    s10, s01, s11 = s00 + 1, s00 + n + 1, s00 + n + 2
+    quads = np.stack([split[:, s00], split[:, s10], split[:, s11], split[:, s01]], axis=-1)
+    quads = quads.reshape(-1, 4)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).reshape(-1, 3)
+    u, v = gregory.grid(n)
+    W, Wu, Wv = gregory.basis(u, v)
+    return TessellationPlan(
+        n=n,
+        basis=W,
+        basis_u=Wu,
+        basis_v=Wv,
+        home_patch=home_patch,
+        home_sample=home_sample,
+        split_faces=tris,
+        weld=weld,
+        n_welded=int(weld.max()) + 1,
+        corner_face=corner_face,
+    )
+
+
+def _edge_faces(m1) -> np.ndarray:
+    """(E1, 2) the faces on either side of every M1 edge (-1 where there is none)."""
+    out = np.full((m1.n_edges, 2), -1, dtype=np.int64)
+    order = np.argsort(m1.he_edge, kind="stable")
+    e = m1.he_edge[order]
+    first = np.ones(len(e), dtype=bool)
+    first[1:] = e[1:] != e[:-1]
+    out[e[first], 0] = m1.he_face[order[first]]
+    out[e[~first], 1] = m1.he_face[order[~first]]
+    return out
+
+
+def _grid_ids(stencil: RoundingStencil, n: int, face_key, edge_key) -> np.ndarray:
+    """(P, (n+1)^2) vertex key of every grid sample of every patch (not yet compacted)."""
+    P = stencil.n_patches
+    faces = face_key[stencil.patch_faces]  # (P, 4)
+    edges = edge_key[stencil.patch_edges]  # (P, 4)
+    n1 = n + 1
+    ids = np.empty((P, n1 * n1), dtype=np.int64)
+    n_face_keys = int(face_key.max()) + 1
+    n_edge_keys = int(edge_key.max()) + 1
+    curve_base = n_face_keys
+    inner_base = curve_base + n_edge_keys * max(n - 1, 0)
+    for k, s in enumerate([0, n, n1 * n1 - 1, n1 * n1 - 1 - n]):
+        ids[:, s] = faces[:, k]
+    if n > 1:
+        t = np.arange(1, n)
+        # (side, start corner, end corner, sample indices along the side)
+        sides = [
+            (0, 0, 1, t),  # v = 0: i = t, j = 0
+            (1, 1, 2, t * n1 + n),  # u = 1: i = n, j = t
+            (2, 3, 2, n * n1 + t),  # v = 1: i = t, j = n
+            (3, 0, 3, t * n1),  # u = 0: i = 0, j = t
+        ]
+        for side, a, b, samples in sides:
+            forward = faces[:, a] < faces[:, b]
+            along = np.where(forward[:, None], t[None, :], n - t[None, :])
+            ids[:, samples] = curve_base + edges[:, side, None] * (n - 1) + along - 1
+        ii, jj = np.meshgrid(t, t, indexing="xy")
+        inner = (jj * n1 + ii).ravel()
+        local = ((jj - 1) * (n - 1) + (ii - 1)).ravel()
+        ids[:, inner] = inner_base + np.arange(P)[:, None] * (n - 1) ** 2 + local[None, :]
+    return ids

@@ -1,0 +1,71 @@
+"""Reference Doo-Sabin subdivision, written independently of lattice_core.rounding.
+
+Plain Doo-Sabin on a polygon mesh: one new point per face corner, F-faces for every face,
+E-faces for interior edges, V-faces for interior vertices. Used to check the rounding stencil's
+first level and the Gregory surface against the true limit (face centroids of a refined mesh are
+exact limit points; their Fourier tangents span the exact limit tangent plane).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _alpha(n: int) -> np.ndarray:
+    k = np.arange(n)
+    a = (3 + 2 * np.cos(2 * np.pi * k / n)) / (4 * n)
+    a[0] = 0.25 + 5 / (4 * n)
+    return a
+
+
+def subdivide(vertices: np.ndarray, faces: list[list[int]]) -> tuple[np.ndarray, list[list[int]]]:
+    """One plain Doo-Sabin step."""
+    points: list[np.ndarray] = []
+    corner: dict[tuple[int, int], int] = {}  # (face, vertex) -> new point
+    for f, face in enumerate(faces):
+        n = len(face)
+        a = _alpha(n)
+        x = vertices[face]
+        for i, v in enumerate(face):
+            corner[(f, v)] = len(points)
+            points.append(np.roll(a, i) @ x)
+    new_faces = [[corner[(f, v)] for v in face] for f, face in enumerate(faces)]
+    directed: dict[tuple[int, int], int] = {}
+    for f, face in enumerate(faces):
+        for i, a in enumerate(face):
+            directed[(a, face[(i + 1) % len(face)])] = f
+    for (a, b), f in directed.items():
+        g = directed.get((b, a))
+        if g is not None and a < b:
+            new_faces.append([corner[(f, b)], corner[(f, a)], corner[(g, a)], corner[(g, b)]])
+    # V-faces: walk ccw around interior vertices (successor crosses the incoming edge).
+    incoming: dict[int, list[int]] = {}
+    for f, face in enumerate(faces):
+        for v in face:
+            incoming.setdefault(v, []).append(f)
+    for v, around in incoming.items():
+        start = around[0]
+        fan, f = [], start
+        while True:
+            fan.append(f)
+            face = faces[f]
+            prev = face[face.index(v) - 1]
+            f = directed.get((v, prev))
+            if f is None or f == start:
+                break
+        if f == start:
+            new_faces.append([corner[(g, v)] for g in fan])
+    return np.array(points), new_faces
+
+
+def face_centroids_and_normals(vertices: np.ndarray, faces: list[list[int]]):
+    """Exact limit points (centroids) and Fourier normals of every face."""
+    cen, nrm = [], []
+    for face in faces:
+        y = vertices[face]
+        k = len(face)
+        t = 2 * np.pi * np.arange(k) / k
+        cen.append(y.mean(axis=0))
+        nrm.append(np.cross(np.cos(t) @ y, np.sin(t) @ y))
+    nrm = np.array(nrm)
+    return np.array(cen), nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
