@@ -151,44 +151,44 @@ class LatticeSurface:
 
     # -- tessellation ---------------------------------------------------------------------------
     def tessellate(self, n: int) -> TriangleMesh:
-        """Watertight triangle mesh at tessellation number n >= 1 (2 n^2 triangles per patch)."""
+        """Watertight triangle mesh at tessellation number n >= 1 (2 n^2 triangles per patch).
+
+        Positions and du, dv come from one dense product of the plan's stacked Gregory basis
+        with all control points; normals are du x dv, the exact M1-face normal at sub-patch
+        corners, and the offset rule where du x dv vanishes.
+        """
         plan = self.plan(n)
-        C = self.control_points
         P = self.n_patches
-        flat = C.transpose(1, 0, 2).reshape(20, P * 3)
-        idx = (plan.home_sample, plan.home_patch)
-
-        def at_homes(B):
-            return (B @ flat).reshape(-1, P, 3)[idx]
-
-        points = at_homes(plan.basis)
-        du, dv = at_homes(plan.basis_u), at_homes(plan.basis_v)
+        flat = self.control_points.transpose(1, 0, 2).reshape(20, P * 3)
+        values = (plan.stacked_basis @ flat).reshape(3, -1, 3)
+        points, du, dv = np.take(values, plan.home_flat, axis=1)
         normals = np.cross(du, dv)
-        exact_ok = np.zeros(len(normals), dtype=bool)
-        corner = np.flatnonzero(plan.corner_face >= 0)
-        if len(corner):
-            faces = plan.corner_face[corner]
-            t1 = self.stencil.fourier_cos[faces] @ self.mesh.vertices
-            t2 = self.stencil.fourier_sin[faces] @ self.mesh.vertices
+        usable = _nondegenerate(normals, du, dv)
+        if len(plan.corner_rows):
+            t1 = self.stencil.fourier_cos @ self.mesh.vertices
+            t2 = self.stencil.fourier_sin @ self.mesh.vertices
+            t1, t2 = t1[plan.corner_faces], t2[plan.corner_faces]
             exact = np.cross(t1, t2)
             good = _nondegenerate(exact, t1, t2)
-            normals[corner[good]] = exact[good]
-            exact_ok[corner[good]] = True
-        bad = np.flatnonzero(~exact_ok & ~_nondegenerate(normals, du, dv))
+            normals[plan.corner_rows[good]] = exact[good]
+            usable[plan.corner_rows[good]] = True
+        bad = np.flatnonzero(~usable)
         if len(bad):
             u, v = gregory.grid(plan.n)
             s = plan.home_sample[bad]
             normals[bad] = self._offset_normals(plan.home_patch[bad], u[s], v[s])
         normals = _unit(normals)
-        welded = np.zeros((plan.n_welded, 3))
-        np.add.at(welded, plan.weld, normals)
-        vertices = np.zeros((plan.n_welded, 3))
-        vertices[plan.weld] = points
-        faces = plan.faces
-        welded = _unit(welded, fallback=lambda: _area_normals(vertices, faces))
+        if plan.weld_matrix is None:
+            vertices, welded = points, normals
+        else:
+            vertices = np.empty((plan.n_welded, 3))
+            vertices[plan.weld] = points
+            welded = _unit(
+                plan.weld_matrix @ normals, fallback=lambda: _area_normals(vertices, plan.faces)
+            )
         return TriangleMesh(
             vertices=vertices,
-            faces=faces,
+            faces=plan.faces,
             normals=welded,
             split_vertices=plan.weld,
             split_faces=plan.split_faces,
@@ -356,14 +356,14 @@ def _nondegenerate(normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndar
     ghost-ring boundary, collapsed V-faces) counts as degenerate even when round-off leaves it
     a direction.
     """
-    scale = np.linalg.norm(a, axis=1) + np.linalg.norm(b, axis=1)
-    length = np.linalg.norm(normals, axis=1)
-    return (length > 1e-8 * scale * scale) & (length > 0)
+    scale = np.sqrt(np.einsum("sd,sd->s", a, a)) + np.sqrt(np.einsum("sd,sd->s", b, b))
+    length2 = np.einsum("sd,sd->s", normals, normals)
+    return (length2 > 1e-16 * scale**4) & (length2 > 0)
 
 
 def _unit(vectors: np.ndarray, fallback=None) -> np.ndarray:
     """Normalise rows; rows of zero length take ``fallback()``'s rows (computed only if needed)."""
-    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    length = np.sqrt(np.einsum("sd,sd->s", vectors, vectors))[:, None]
     if fallback is not None:
         weak = length[:, 0] <= 1e-300
         if weak.any():

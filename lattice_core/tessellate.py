@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from lattice_core import gregory
 from lattice_core.rounding import RoundingStencil
@@ -27,28 +28,30 @@ class TessellationPlan:
 
     Attributes:
         n: tessellation number.
-        basis, basis_u, basis_v: ((n+1)^2, 20) Gregory basis on the grid.
+        stacked_basis: (3 (n+1)^2, 20) Gregory basis on the grid: values, d/du, d/dv.
         home_patch, home_sample: (Ns,) where each split vertex is evaluated.
+        home_flat: (Ns,) ``home_sample * P + home_patch``, the row in a (samples x patches) grid.
         split_faces: (T, 3) triangles over split vertices (consistently oriented).
-        weld: (Ns,) welded vertex of each split vertex.
+        weld: (Ns,) welded vertex of each split vertex (the identity without creases/boundaries
+            that merge anything).
         n_welded: number of welded vertices.
-        corner_face: (Ns,) M1 face whose centroid the split vertex is, or -1.
+        faces: (T, 3) triangles over welded vertices.
+        weld_matrix: (n_welded, Ns) CSR summing split rows into welded rows, None if identity.
+        corner_rows, corner_faces: split vertices that are sub-patch corners, and their M1 face.
     """
 
     n: int
-    basis: np.ndarray
-    basis_u: np.ndarray
-    basis_v: np.ndarray
+    stacked_basis: np.ndarray
     home_patch: np.ndarray
     home_sample: np.ndarray
+    home_flat: np.ndarray
     split_faces: np.ndarray
     weld: np.ndarray
     n_welded: int
-    corner_face: np.ndarray
-
-    @property
-    def faces(self) -> np.ndarray:
-        return self.weld[self.split_faces]
+    faces: np.ndarray
+    weld_matrix: sp.csr_matrix | None
+    corner_rows: np.ndarray
+    corner_faces: np.ndarray
 
 
 def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
@@ -76,14 +79,25 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
     )
     split = split_inverse.reshape(split_ids.shape)
     samples = (n + 1) ** 2
+    P = stencil.n_patches
     home_patch, home_sample = np.divmod(first, samples)
-    _, weld_of_sample = np.unique(welded_ids.ravel(), return_inverse=True)
-    weld = np.empty(len(split_unique), dtype=np.int64)
-    weld[split.ravel()] = weld_of_sample
-    corner_face = np.full(len(split_unique), -1, dtype=np.int64)
-    corner_samples = [0, n, samples - 1, samples - 1 - n]  # (0,0), (n,0), (n,n), (0,n)
-    for k, s in enumerate(corner_samples):
+    # Welded ids numbered in order of first appearance among split vertices, so that the weld
+    # is the identity wherever nothing merges.
+    weld_key = welded_ids.ravel()[first]
+    _, first_of_key, key_of_split = np.unique(weld_key, return_index=True, return_inverse=True)
+    rank = np.empty(len(first_of_key), dtype=np.int64)
+    rank[np.argsort(first_of_key, kind="stable")] = np.arange(len(first_of_key))
+    weld = rank[key_of_split]
+    n_split, n_welded = len(split_unique), len(first_of_key)
+    weld_matrix = None
+    if n_welded != n_split:
+        weld_matrix = sp.csr_matrix(
+            (np.ones(n_split), (weld, np.arange(n_split))), shape=(n_welded, n_split)
+        )
+    corner_face = np.full(n_split, -1, dtype=np.int64)
+    for k, s in enumerate([0, n, samples - 1, samples - 1 - n]):  # (0,0), (n,0), (n,n), (0,n)
         corner_face[split[:, s]] = stencil.patch_faces[:, k]
+    corner_rows = np.flatnonzero(corner_face >= 0)
 
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="xy")
     s00 = (j * (n + 1) + i).ravel()
@@ -92,18 +106,19 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
     quads = quads.reshape(-1, 4)
     tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).reshape(-1, 3)
     u, v = gregory.grid(n)
-    W, Wu, Wv = gregory.basis(u, v)
     return TessellationPlan(
         n=n,
-        basis=W,
-        basis_u=Wu,
-        basis_v=Wv,
+        stacked_basis=np.concatenate(gregory.basis(u, v)),
         home_patch=home_patch,
         home_sample=home_sample,
+        home_flat=home_sample * P + home_patch,
         split_faces=tris,
         weld=weld,
-        n_welded=int(weld.max()) + 1,
-        corner_face=corner_face,
+        n_welded=n_welded,
+        faces=weld[tris],
+        weld_matrix=weld_matrix,
+        corner_rows=corner_rows,
+        corner_faces=corner_face[corner_rows],
     )
 
 

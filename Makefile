@@ -1,0 +1,63 @@
+# lattice-session developer entry points. Everything runs from .venv/bin; nothing is activated.
+#   make test    venv + editable install (.[test]) + web client build + ruff + pytest
+#   make demo    round, tessellate and render the built-in demo model into out/demo/
+#   make lint    ruff check + ruff format --check
+#   make format  ruff format + ruff check --fix
+#   make bench   run every bench/*.py script
+
+VENV      ?= .venv
+PY        := $(VENV)/bin/python
+WEB       := clients/web
+PYTEST_ARGS ?=
+# Offscreen VTK without a display (EGL, Mesa llvmpipe); see docs in README.
+export VTK_DEFAULT_OPENGL_WINDOW ?= vtkEGLRenderWindow
+
+# uv on PATH, else the one installed into the venv (after the pip fallback below).
+UV = $(shell command -v uv 2>/dev/null || echo $(VENV)/bin/uv)
+
+.PHONY: test demo lint format bench venv install web
+
+test: install web lint
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+demo: install
+	$(VENV)/bin/lattice demo
+
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: install
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+bench: install
+	@set -e; for script in bench/*.py; do \
+	    [ -e "$$script" ] || { echo "no bench/*.py scripts"; break; }; \
+	    echo "== $$script"; $(PY) "$$script"; \
+	done
+
+venv: $(PY)
+
+# A venv from uv when available (fast), else python3 -m venv, which then gets uv via pip.
+$(PY):
+	@if command -v uv >/dev/null 2>&1; then \
+	    uv venv --python python3 $(VENV); \
+	else \
+	    python3 -m venv $(VENV) && $(VENV)/bin/pip install -q --disable-pip-version-check uv; \
+	fi
+
+install: $(VENV)/.installed
+
+# Re-installs only when the project metadata changes.
+$(VENV)/.installed: pyproject.toml | $(PY)
+	$(UV) pip install --python $(PY) -e '.[test]'
+	@touch $@
+
+# The web client is optional: built only when clients/web/package.json exists.
+web:
+	@if [ -f $(WEB)/package.json ]; then \
+	    cd $(WEB) && npm ci --no-audit --no-fund && npm run --if-present build; \
+	else \
+	    echo "no $(WEB)/package.json: skipping the web client build"; \
+	fi
