@@ -2,6 +2,7 @@
 
 from lattice_core.fit import PreparedFit, fit_samples, prepare_fit
 from lattice_core.inverse import InverseRounding, inverse_round
+from lattice_core.io import load, read_mesh, write_triangles
 from lattice_core.mesh import LatticeMesh
 from lattice_core.surface import LatticeSurface, Projection, TriangleMesh, round_mesh
 from lattice_core.topology import LatticeMeshError, Topology, build_topology
@@ -18,6 +19,9 @@ __all__ = [
     "build_topology",
     "fit_samples",
     "inverse_round",
+    "load",
     "prepare_fit",
+    "read_mesh",
     "round_mesh",
+    "write_triangles",
 ]

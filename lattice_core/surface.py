@@ -28,6 +28,14 @@ class _CachedStencil:
     plans: dict[int, TessellationPlan] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
+    @cached_property
+    def control_by_slot(self) -> sp.csr_matrix:
+        """The control stencil with rows reordered slot-major (row k P + p), so that each
+        coordinate's control points come out as a contiguous (20, P) block."""
+        P = self.stencil.n_patches
+        order = (np.arange(P)[None, :] * 20 + np.arange(20)[:, None]).ravel()
+        return self.stencil.control[order].tocsr()
+
     def plan(self, n: int) -> TessellationPlan:
         with self.lock:
             plan = self.plans.get(n)
@@ -128,9 +136,15 @@ class LatticeSurface:
         return self.stencil.patch_lattice_face
 
     @cached_property
+    def _control_by_coordinate(self) -> np.ndarray:
+        """(3, 20, P): control points, one contiguous (slot, patch) block per coordinate."""
+        flat = self._cached.control_by_slot @ self.mesh.vertices
+        return np.ascontiguousarray(flat.T).reshape(3, 20, self.n_patches)
+
+    @cached_property
     def control_points(self) -> np.ndarray:
         """(P, 20, 3) Gregory control points of every sub-patch."""
-        return (self.stencil.control @ self.mesh.vertices).reshape(self.n_patches, 20, 3)
+        return self._control_by_coordinate.transpose(2, 1, 0)
 
     @cached_property
     def vertex_points(self) -> np.ndarray:
@@ -153,31 +167,37 @@ class LatticeSurface:
     def tessellate(self, n: int) -> TriangleMesh:
         """Watertight triangle mesh at tessellation number n >= 1 (2 n^2 triangles per patch).
 
-        Positions and du, dv come from one dense product of the plan's stacked Gregory basis
-        with all control points; normals are du x dv, the exact M1-face normal at sub-patch
-        corners, and the offset rule where du x dv vanishes.
+        Positions and du, dv come from dense products of the plan's stacked Gregory basis with
+        the control points; normals are du x dv, the exact M1-face normal at sub-patch corners,
+        and the offset rule where du x dv vanishes.
         """
         plan = self.plan(n)
-        P = self.n_patches
-        flat = self.control_points.transpose(1, 0, 2).reshape(20, P * 3)
-        values = (plan.stacked_basis @ flat).reshape(3, -1, 3)
-        points, du, dv = np.take(values, plan.home_flat, axis=1)
-        normals = np.cross(du, dv)
-        usable = _nondegenerate(normals, du, dv)
+        # One (3 samples, 20) x (20, P) product per coordinate: rows are value, d/du, d/dv.
+        # Coordinates stay separate contiguous arrays until the end (cross products and norms on
+        # 1-D arrays are several times faster than on (N, 3) rows).
+        grids = np.stack([plan.stacked_basis @ block for block in self._control_by_coordinate])
+        values = np.take(grids.reshape(9, -1), plan.home_flat, axis=1)
+        px, ux, vx, py, uy, vy, pz, uz, vz = values
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        scale = np.sqrt(ux * ux + uy * uy + uz * uz) + np.sqrt(vx * vx + vy * vy + vz * vz)
+        length2 = nx * nx + ny * ny + nz * nz
+        usable = (length2 > 1e-16 * scale**4) & (length2 > 0)
+        inverse = 1.0 / np.sqrt(np.where(usable, length2, 1.0))
+        points = np.stack([px, py, pz], axis=1)
+        normals = np.stack([nx * inverse, ny * inverse, nz * inverse], axis=1)
         if len(plan.corner_rows):
             t1 = self.stencil.fourier_cos @ self.mesh.vertices
             t2 = self.stencil.fourier_sin @ self.mesh.vertices
             t1, t2 = t1[plan.corner_faces], t2[plan.corner_faces]
             exact = np.cross(t1, t2)
             good = _nondegenerate(exact, t1, t2)
-            normals[plan.corner_rows[good]] = exact[good]
+            normals[plan.corner_rows[good]] = _unit(exact[good])
             usable[plan.corner_rows[good]] = True
         bad = np.flatnonzero(~usable)
         if len(bad):
             u, v = gregory.grid(plan.n)
             s = plan.home_sample[bad]
-            normals[bad] = self._offset_normals(plan.home_patch[bad], u[s], v[s])
-        normals = _unit(normals)
+            normals[bad] = _unit(self._offset_normals(plan.home_patch[bad], u[s], v[s]))
         if plan.weld_matrix is None:
             vertices, welded = points, normals
         else:

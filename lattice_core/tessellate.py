@@ -30,7 +30,8 @@ class TessellationPlan:
         n: tessellation number.
         stacked_basis: (3 (n+1)^2, 20) Gregory basis on the grid: values, d/du, d/dv.
         home_patch, home_sample: (Ns,) where each split vertex is evaluated.
-        home_flat: (Ns,) ``home_sample * P + home_patch``, the row in a (samples x patches) grid.
+        home_flat: (Ns,) ``home_sample * P + home_patch``, the column in a (samples x patches)
+            grid flattened sample-major.
         split_faces: (T, 3) triangles over split vertices (consistently oriented).
         weld: (Ns,) welded vertex of each split vertex (the identity without creases/boundaries
             that merge anything).

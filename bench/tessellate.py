@@ -1,0 +1,150 @@
+"""Tessellation speed: Lattice rounding (cold and warm) against Loop subdivision peers.
+
+For the spot control mesh (when ../shared/data is present) and a generated ~1,000-face lattice,
+at n = 4, 8, 16:
+
+* cold: stencil and tessellation plan built from scratch, then one tessellation;
+* warm: new vertex positions with the same topology and weights (a presenter's drag or a
+  lattice edit): one sparse product and one dense product with the cached plan;
+* VTK's Loop subdivision (``pyvista.PolyData.subdivide(k, "loop")``) and
+  ``trimesh.remesh.subdivide_loop`` at the level k giving about the same number of triangles.
+
+All timings single-threaded (OPENBLAS_NUM_THREADS=1, as VTK's filter is), best of several runs.
+Targets (issue 2): cold at least as fast as VTK's Loop; warm at least 20x faster than it.
+
+Run: .venv/bin/python bench/tessellate.py
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyvista as pv
+import trimesh
+
+import lattice_core as lc
+from lattice_core import surface as surface_module
+
+DATA = Path(
+    os.environ.get("LATTICE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
+)
+
+
+def generated_lattice(nu: int = 36, nv: int = 20, seed: int = 3) -> lc.LatticeMesh:
+    """A bumpy torus of quads with every other quad split into triangles (~1,000 faces)."""
+    a = 2 * np.pi * np.arange(nu) / nu
+    b = 2 * np.pi * np.arange(nv) / nv
+    A, B = np.meshgrid(a, b, indexing="ij")
+    r = 0.7 + 0.08 * np.sin(5 * A) * np.cos(3 * B)
+    xyz = np.stack(
+        [(2 + r * np.cos(B)) * np.cos(A), (2 + r * np.cos(B)) * np.sin(A), r * np.sin(B)], -1
+    )
+    rng = np.random.default_rng(seed)
+    vertices = xyz.reshape(-1, 3) + rng.normal(scale=0.01, size=(nu * nv, 3))
+
+    def idx(i, j):
+        return (i % nu) * nv + (j % nv)
+
+    faces = []
+    for i in range(nu):
+        for j in range(nv):
+            q = [idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)]
+            faces += [q] if (i + j) % 2 else [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]
+    return lc.LatticeMesh(vertices, faces)
+
+
+def triangulated(mesh: lc.LatticeMesh) -> tuple[np.ndarray, np.ndarray]:
+    tris = [[f[0], f[i], f[i + 1]] for f in mesh.faces for i in range(1, len(f) - 1)]
+    return mesh.vertices, np.asarray(tris, dtype=np.int64)
+
+
+def best_of(fn, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def cold(mesh: lc.LatticeMesh, n: int):
+    surface_module._stencils.clear()
+    return lc.round_mesh(mesh).tessellate(n)
+
+
+def main() -> int:
+    meshes = []
+    spot = DATA / "meshes" / "spot_control_mesh.obj"
+    if spot.exists():
+        meshes.append(("spot control mesh", lc.load(spot)))
+    else:
+        print(f"(spot control mesh skipped: {spot} not present)")
+    meshes.append(("generated 1,080-face lattice", generated_lattice()))
+    rng = np.random.default_rng(0)
+    rows = []
+    for name, mesh in meshes:
+        v, f = triangulated(mesh)
+        poly = pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+        lc.round_mesh(mesh).tessellate(2)  # imports and first-call overheads out of the way
+        for n in (4, 8, 16):
+            tri = cold(mesh, n)
+            triangles = len(tri.faces)
+            k = max(1, round(math.log(triangles / len(f), 4)))
+            t_cold = best_of(lambda mesh=mesh, n=n: cold(mesh, n), 3)
+            moved = [
+                mesh.vertices + rng.normal(scale=1e-3, size=mesh.vertices.shape) for _ in range(4)
+            ]
+            t_warm = best_of(
+                lambda moved=moved, mesh=mesh, n=n: [
+                    lc.round_mesh(mesh.with_vertices(x)).tessellate(n) for x in moved
+                ],
+                5,
+            ) / len(moved)
+            vtk_out = poly.subdivide(k, "loop")
+            t_vtk = best_of(lambda poly=poly, k=k: poly.subdivide(k, "loop"), 3)
+            t_tm = best_of(
+                lambda v=v, f=f, k=k: trimesh.remesh.subdivide_loop(v, f, iterations=k), 2
+            )
+            rows.append(
+                (
+                    name,
+                    n,
+                    triangles,
+                    len(tri.vertices),
+                    k,
+                    vtk_out.n_cells,
+                    t_cold,
+                    t_warm,
+                    t_vtk,
+                    t_tm,
+                )
+            )
+    header = (
+        f"{'mesh':30s} {'n':>3s} {'tris':>8s} {'verts':>8s} {'loop k':>6s} {'loop tris':>9s} "
+        f"{'cold ms':>8s} {'warm ms':>8s} {'vtk ms':>8s} {'trimesh ms':>10s} "
+        f"{'cold Mv/s':>9s} {'warm Mv/s':>9s} {'vtk/cold':>8s} {'vtk/warm':>8s} {'tm/warm':>8s}"
+    )
+    print(header)
+    print("-" * len(header))
+    for name, n, tris, verts, k, ltris, tc, tw, tv, tt in rows:
+        print(
+            f"{name:30s} {n:3d} {tris:8d} {verts:8d} {k:6d} {ltris:9d} {tc * 1e3:8.1f} "
+            f"{tw * 1e3:8.2f} {tv * 1e3:8.1f} {tt * 1e3:10.1f} "
+            f"{verts / tc / 1e6:9.2f} {verts / tw / 1e6:9.2f} "
+            f"{tv / tc:8.2f} {tv / tw:8.1f} {tt / tw:8.1f}"
+        )
+    print("\ntargets: vtk/cold >= 1 (cold at least as fast as VTK Loop), vtk/warm >= 20")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
