@@ -162,7 +162,7 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     # Ghost ring: for every M1 boundary edge a->b, ghost quad (b, a, g_a, g_b) with g_a at a.
     offsets = np.zeros(n_real_faces + 1, dtype=np.int64)
     np.cumsum(m1_sizes, out=offsets[1:])
-    real = build_topology((offsets, m1_indices), n_points)
+    real = build_topology((offsets, m1_indices), n_points, check_vertex_fans=False)
     bnd = np.flatnonzero(real.he_twin < 0)
     ghost_of = np.full(n_points, -1)
     bnd_vertices = real.he_src[bnd]
@@ -172,7 +172,7 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     n_m1 = n_points + len(bnd)
     all_indices = np.concatenate([m1_indices, ghost_quads])
     all_offsets = np.concatenate([offsets, offsets[-1] + 4 * np.arange(1, len(bnd) + 1)])
-    m1 = build_topology((all_offsets, all_indices), n_m1)
+    m1 = build_topology((all_offsets, all_indices), n_m1, check_vertex_fans=False)
     w1_full = sp.vstack([w1, w1[bnd_vertices]]).tocsr()
 
     # Canonical keys of M1 boundary points: (lattice edge, which endpoint), equal on both sheets.

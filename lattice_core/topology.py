@@ -173,6 +173,7 @@ def build_topology(
     n_vertices: int,
     *,
     fix_orientation: bool = False,
+    check_vertex_fans: bool = True,
 ) -> Topology:
     """Validate polygon faces and build their half-edge tables.
 
@@ -182,6 +183,8 @@ def build_topology(
         n_vertices: number of vertices the indices refer to.
         fix_orientation: re-orient faces consistently (per connected component, keeping the
             orientation of each component's first face) instead of rejecting inconsistent input.
+        check_vertex_fans: check that the faces at each vertex form one fan; only internal
+            meshes that are manifold by construction (the rounding's M1) skip it.
 
     Raises:
         LatticeMeshError naming the first offending face, edge or vertex: out-of-range index,
@@ -268,7 +271,8 @@ def build_topology(
     if len(unused):
         raise LatticeMeshError(f"vertex {unused[0]} is not used by any face")
 
-    _check_vertex_manifold(he_src, he_next, he_twin, he_prev, n_vertices)
+    if check_vertex_fans:
+        _check_vertex_manifold(he_src, he_next, he_twin, he_prev, n_vertices)
 
     edges = np.stack([edge_keys // n_vertices, edge_keys % n_vertices], axis=1)
     return Topology(

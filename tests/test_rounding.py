@@ -526,3 +526,39 @@ def test_cube_lattice_fit_to_unit_sphere_regression():
     assert rms <= 3.7e-2 * 1.1
     finer = _sphere_fit_rms(shapes.icosphere(1), iterations=1)
     assert finer < rms
+
+
+# -- bad input ---------------------------------------------------------------------------------
+def _two_quads_sharing_two_edges() -> lc.LatticeMesh:
+    """A pillow: every vertex is interior with only two faces around it."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 1]], dtype=float)
+    return lc.LatticeMesh(v, [[0, 1, 2, 3], [0, 3, 2, 1]])
+
+
+BAD_CALLS = {
+    "tessellate(n=0)": (lambda s: s.tessellate(0), ValueError, "n=0"),
+    "tessellate(n=2.5)": (lambda s: s.tessellate(2.5), ValueError, "n=2.5"),
+    "evaluate(patch out of range)": (
+        lambda s: s.evaluate([s.n_patches], [0.5], [0.5]),
+        ValueError,
+        r"patch\[0\]=24 outside",
+    ),
+    "evaluate(u=1.5)": (lambda s: s.evaluate([0], [1.5], [0.5]), ValueError, r"u\[0\]=1.5"),
+    "evaluate(v=nan)": (lambda s: s.evaluate([0], [0.5], [np.nan]), ValueError, r"v\[0\]=nan"),
+    "evaluate(lengths differ)": (lambda s: s.evaluate([0, 1], [0.5], [0.5]), ValueError, "differ"),
+    "project(nan)": (lambda s: s.project([[0, 0, np.nan]]), ValueError, "NaN"),
+    "project(shape)": (lambda s: s.project([1, 2, 3]), ValueError, "shape"),
+}
+
+
+@pytest.mark.parametrize("call", sorted(BAD_CALLS))
+def test_surface_calls_reject_bad_arguments(call):
+    surface = lc.round_mesh(shapes.cube())
+    fn, error, message = BAD_CALLS[call]
+    with pytest.raises(error, match=message):
+        fn(surface)
+
+
+def test_rounding_rejects_interior_vertex_with_two_faces():
+    with pytest.raises(lc.LatticeMeshError, match="vertex 0 is interior with only 2 faces"):
+        lc.round_mesh(_two_quads_sharing_two_edges())
