@@ -109,6 +109,13 @@ def main() -> int:
                 ],
                 5,
             ) / len(moved)
+            t_warm32 = best_of(
+                lambda moved=moved, mesh=mesh, n=n: [
+                    lc.round_mesh(mesh.with_vertices(x)).tessellate(n, dtype=np.float32)
+                    for x in moved
+                ],
+                5,
+            ) / len(moved)
             vtk_out = poly.subdivide(k, "loop")
             t_vtk = best_of(lambda poly=poly, k=k: poly.subdivide(k, "loop"), 3)
             t_tm = best_of(
@@ -124,25 +131,28 @@ def main() -> int:
                     vtk_out.n_cells,
                     t_cold,
                     t_warm,
+                    t_warm32,
                     t_vtk,
                     t_tm,
                 )
             )
     header = (
         f"{'mesh':30s} {'n':>3s} {'tris':>8s} {'verts':>8s} {'loop k':>6s} {'loop tris':>9s} "
-        f"{'cold ms':>8s} {'warm ms':>8s} {'vtk ms':>8s} {'trimesh ms':>10s} "
-        f"{'cold Mv/s':>9s} {'warm Mv/s':>9s} {'vtk/cold':>8s} {'vtk/warm':>8s} {'tm/warm':>8s}"
+        f"{'cold ms':>8s} {'warm ms':>8s} {'f32 ms':>7s} {'vtk ms':>8s} {'trimesh ms':>10s} "
+        f"{'cold Mv/s':>9s} {'warm Mv/s':>9s} {'vtk/cold':>8s} {'vtk/warm':>8s} {'vtk/f32':>7s} "
+        f"{'tm/warm':>8s}"
     )
     print(header)
     print("-" * len(header))
-    for name, n, tris, verts, k, ltris, tc, tw, tv, tt in rows:
+    for name, n, tris, verts, k, ltris, tc, tw, tw32, tv, tt in rows:
         print(
             f"{name:30s} {n:3d} {tris:8d} {verts:8d} {k:6d} {ltris:9d} {tc * 1e3:8.1f} "
-            f"{tw * 1e3:8.2f} {tv * 1e3:8.1f} {tt * 1e3:10.1f} "
+            f"{tw * 1e3:8.2f} {tw32 * 1e3:7.2f} {tv * 1e3:8.1f} {tt * 1e3:10.1f} "
             f"{verts / tc / 1e6:9.2f} {verts / tw / 1e6:9.2f} "
-            f"{tv / tc:8.2f} {tv / tw:8.1f} {tt / tw:8.1f}"
+            f"{tv / tc:8.2f} {tv / tw:8.1f} {tv / tw32:7.1f} {tt / tw:8.1f}"
         )
-    print("\ntargets: vtk/cold >= 1 (cold at least as fast as VTK Loop), vtk/warm >= 20")
+    print("\nwarm = float64 reference; f32 = tessellate(n, dtype=np.float32), the render path")
+    print("targets: vtk/cold >= 1 (cold at least as fast as VTK Loop), vtk/warm >= 20")
     return 0
 
 

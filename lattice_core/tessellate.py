@@ -54,6 +54,16 @@ class TessellationPlan:
     corner_rows: np.ndarray
     corner_faces: np.ndarray
 
+    def basis_as(self, dtype: type) -> np.ndarray:
+        """The stacked basis in ``dtype`` (float64 as built; other types converted once)."""
+        if np.dtype(dtype) == self.stacked_basis.dtype:
+            return self.stacked_basis
+        cache = self.__dict__.setdefault("_basis_by_dtype", {})
+        key = np.dtype(dtype).str
+        if key not in cache:
+            cache[key] = self.stacked_basis.astype(dtype)
+        return cache[key]
+
 
 def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
     if int(n) != n or n < 1:

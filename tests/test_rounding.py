@@ -562,3 +562,13 @@ def test_surface_calls_reject_bad_arguments(call):
 def test_rounding_rejects_interior_vertex_with_two_faces():
     with pytest.raises(lc.LatticeMeshError, match="vertex 0 is interior with only 2 faces"):
         lc.round_mesh(_two_quads_sharing_two_edges())
+
+
+def test_single_precision_tessellation_matches_the_reference():
+    mesh = _sharp_rim_prism()
+    surface = lc.round_mesh(mesh)
+    ref, fast = surface.tessellate(5), surface.tessellate(5, dtype=np.float32)
+    assert fast.vertices.dtype == np.float32 and fast.normals.dtype == np.float32
+    assert np.array_equal(ref.faces, fast.faces)
+    assert np.abs(ref.vertices - fast.vertices).max() <= 1e-6 * mesh.diagonal
+    assert _angle_deg(ref.split_normals, fast.split_normals.astype(float)).max() <= 0.05
