@@ -197,9 +197,11 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     patch_vertex = np.arange(n_points)  # every non-ghost M1 vertex
     c0 = _first_corner(m1, patch_vertex, n_real_faces)
     control_m1, patch_faces, patch_edges = _patch_controls(m1, c0)
-    basis_rows = sp.vstack([cen_m1, handle_m1, nu_m1]).tocsr()
-    control = (control_m1 @ basis_rows @ w1_full).tocsr()
-    centroid = (cen_m1 @ w1_full).tocsr()
+    # All per-face rows over lattice vertices in one product: [centroid; handle; nu; cos; sin].
+    F1, H1 = m1.n_faces, m1.n_halfedges
+    over_lattice = (sp.vstack([cen_m1, handle_m1, nu_m1, cos_m1, sin_m1]).tocsr() @ w1_full).tocsr()
+    control = (control_m1 @ over_lattice[: F1 + 2 * H1]).tocsr()
+    centroid = over_lattice[:F1]
 
     # Where lattice vertices land (2.6): V-face centroid, or the crease/boundary point.
     vertex_point = _vertex_point_rows(
@@ -216,8 +218,8 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
         control=control,
         m1_point=w1_full,
         centroid=centroid,
-        fourier_cos=(cos_m1 @ w1_full).tocsr(),
-        fourier_sin=(sin_m1 @ w1_full).tocsr(),
+        fourier_cos=over_lattice[F1 + 2 * H1 : 2 * F1 + 2 * H1],
+        fourier_sin=over_lattice[2 * F1 + 2 * H1 :],
         vertex_point=vertex_point,
         patch_faces=patch_faces,
         patch_edges=patch_edges,
