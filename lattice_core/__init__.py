@@ -1,5 +1,6 @@
 """Lattice core: coarse polygon meshes with rounding weights, rounded into smooth surfaces."""
 
+from lattice_core.codec import CodecError, save
 from lattice_core.fit import PreparedFit, fit_samples, prepare_fit
 from lattice_core.inverse import InverseRounding, inverse_round
 from lattice_core.io import load, read_mesh, write_triangles
@@ -8,6 +9,7 @@ from lattice_core.surface import LatticeSurface, Projection, TriangleMesh, round
 from lattice_core.topology import LatticeMeshError, Topology, build_topology
 
 __all__ = [
+    "CodecError",
     "InverseRounding",
     "LatticeMesh",
     "LatticeMeshError",
@@ -23,5 +25,6 @@ __all__ = [
     "prepare_fit",
     "read_mesh",
     "round_mesh",
+    "save",
     "write_triangles",
 ]

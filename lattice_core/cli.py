@@ -32,6 +32,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("reconstruct", "CT/MR volume -> Lattice mesh", "lattice_core.volume.cli:add_reconstruct"),
     ("slices", "volume slice -> PNG with its placement", "lattice_core.volume.cli:add_slices"),
     ("convert", "convert a dense triangle mesh to a .lat file", "lattice_core.convert:add_parser"),
+    ("export", "write X3D/VRML or a tessellated surface", "lattice_core.x3d:add_export"),
     ("serve", "run the session server", "session.cli:add_serve"),
     ("token", "print a join link for a session", "session.cli:add_token"),
     ("view", "show a live session in a pyvista window", "clients.viewer:add_view"),
