@@ -1,6 +1,6 @@
 # lattice-session developer entry points. Everything runs from .venv/bin; nothing is activated.
 #   make test    venv + editable install (.[test]) + web client build + ruff + pytest
-#   make demo    round, tessellate and render the built-in demo model into out/demo/
+#   make demo    start the session server with the demo session and print its links
 #   make lint    ruff check + ruff format --check
 #   make format  ruff format + ruff check --fix
 #   make bench   run every bench/*.py script
@@ -20,8 +20,10 @@ UV = $(shell command -v uv 2>/dev/null || echo $(VENV)/bin/uv)
 test: install web lint
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-demo: install
-	$(VENV)/bin/lattice demo
+# The main job on its embedded defaults: the session server with the demo session on
+# 127.0.0.1:8765 (data in ./lattice-data); it prints the presenter and viewer links.
+demo: install web
+	$(VENV)/bin/lattice serve --demo
 
 lint: install
 	$(VENV)/bin/ruff check .
