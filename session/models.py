@@ -26,6 +26,13 @@ DENSE_FORMATS = ("stl", "obj", "ply")
 _SHA_RE = re.compile(r"[0-9a-f]{64}\Z")
 
 
+#: Upload limits. Lattice models are coarse (hundreds to a few thousand faces); a checksum-valid
+#: stream can still claim far more elements than its size suggests, and decoding costs about
+#: 25 us and 1.5 kB per vertex, so the server refuses such claims before decoding them.
+MAX_MODEL_VERTICES = 100_000
+MAX_MODEL_FACES = 200_000
+
+
 @dataclass(frozen=True, slots=True)
 class ModelEntry:
     sha256: str
@@ -88,10 +95,19 @@ class ModelStore:
         max_bytes: largest accepted .lat upload.
     """
 
-    def __init__(self, root: str | Path, *, max_bytes: int = 64 << 20) -> None:
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        max_bytes: int = 64 << 20,
+        max_vertices: int = MAX_MODEL_VERTICES,
+        max_faces: int = MAX_MODEL_FACES,
+    ) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.max_bytes = max_bytes
+        self.max_vertices = max_vertices
+        self.max_faces = max_faces
 
     def _path(self, sha256: str, suffix: str) -> Path:
         return self.root / sha256[:2] / f"{sha256}{suffix}"
@@ -113,7 +129,7 @@ class ModelStore:
         if known is not None:
             return known
         try:
-            mesh = decode(data)
+            mesh = decode(data, max_vertices=self.max_vertices, max_faces=self.max_faces)
         except CodecError as exc:
             raise ModelError(f"not a valid .lat file: {exc}") from exc
         entry = model_entry(mesh, sha, len(data))

@@ -922,3 +922,12 @@ def test_send_queue_coalesces_ephemera_and_resyncs_on_overflow():
     assert order == [b"SNAPSHOT", b"ack-1", b"ack-2"]  # acks follow the state they confirm
     assert conn.statistics().resyncs == 1
     assert conn.statistics().peak_queued_bytes <= 1000
+
+
+def test_model_store_refuses_streams_over_its_element_limits(tmp_path, demo_lat):
+    from session.models import ModelError, ModelStore
+
+    store = ModelStore(tmp_path / "models", max_vertices=10)
+    with pytest.raises(ModelError, match=r"vertex_count.*exceeds limit 10"):
+        store.put_lat(demo_lat)
+    assert not any((tmp_path / "models").rglob("*.lat"))
