@@ -189,7 +189,8 @@ class LatticeSurface:
         # Vanishing du x dv (relative to the frame's size) means a degenerate frame; single
         # precision leaves round-off directions up to ~1e-4 of it.
         threshold = 1e-16 if np.dtype(dtype) == np.float64 else 1e-7
-        usable = (length2 > threshold * scale**4) & (length2 > 0)
+        floor = _FRAME_FLOOR * self.mesh.diagonal
+        usable = (length2 > threshold * scale**4) & (length2 > 0) & (scale > floor)
         inverse = (1.0 / np.sqrt(np.where(usable, length2, 1.0))).astype(dtype, copy=False)
         points = np.stack([px, py, pz], axis=1)
         normals = np.stack([nx * inverse, ny * inverse, nz * inverse], axis=1)
@@ -198,7 +199,7 @@ class LatticeSurface:
             t2 = self.stencil.fourier_sin @ self.mesh.vertices
             t1, t2 = t1[plan.corner_faces], t2[plan.corner_faces]
             exact = np.cross(t1, t2)
-            good = _nondegenerate(exact, t1, t2)
+            good = _nondegenerate(exact, t1, t2, floor)
             normals[plan.corner_rows[good]] = _unit(exact[good]).astype(dtype)
             usable[plan.corner_rows[good]] = True
         bad = np.flatnonzero(~usable)
@@ -269,7 +270,7 @@ class LatticeSurface:
         """
         points, du, dv = self.derivatives(patch, u, v)
         normals = np.cross(du, dv)
-        bad = ~_nondegenerate(normals, du, dv)
+        bad = ~_nondegenerate(normals, du, dv, _FRAME_FLOOR * self.mesh.diagonal)
         if bad.any():
             p, uu, vv = self._check_params(patch, u, v)
             normals[bad] = self._offset_normals(p[bad], uu[bad], vv[bad])
@@ -379,8 +380,14 @@ class LatticeSurface:
         return u, v
 
 
-def _nondegenerate(normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """normals = a x b is usable: not small against (|a| + |b|)^2.
+#: Frames whose derivatives sum to less than this fraction of the lattice diagonal are
+#: degenerate whatever their direction: where both derivatives vanish exactly (a weight-0
+#: corner collapses a V-face to a point) round-off would otherwise pick the normal.
+_FRAME_FLOOR = 1e-9
+
+
+def _nondegenerate(normals: np.ndarray, a: np.ndarray, b: np.ndarray, floor: float) -> np.ndarray:
+    """normals = a x b is usable: not small against (|a| + |b|)^2, and |a| + |b| > floor.
 
     Relative to the sum, not the product, so that a vanishing cross-boundary derivative (the
     ghost-ring boundary, collapsed V-faces) counts as degenerate even when round-off leaves it
@@ -388,7 +395,7 @@ def _nondegenerate(normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndar
     """
     scale = np.sqrt(np.einsum("sd,sd->s", a, a)) + np.sqrt(np.einsum("sd,sd->s", b, b))
     length2 = np.einsum("sd,sd->s", normals, normals)
-    return (length2 > 1e-16 * scale**4) & (length2 > 0)
+    return (length2 > 1e-16 * scale**4) & (length2 > 0) & (scale > floor)
 
 
 def _unit(vectors: np.ndarray, fallback=None) -> np.ndarray:

@@ -22,3 +22,7 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data not present (set LATTICE_SHARED_DATA to its location)")
     return SHARED_DATA
+
+
+# The session-wide headless Chromium shared by every browser test (tests/web_support.py).
+from tests.web_support import browser  # noqa: E402, F401

@@ -1,0 +1,60 @@
+// DOM panels of the conference view. User text (names, annotations, chat) only ever goes in
+// through textContent: nothing from the network is parsed as HTML.
+
+/**
+ * @param {string} id
+ * @returns {any}
+ */
+export const $ = (id) => document.getElementById(id);
+
+/**
+ * Element with text children (strings become text nodes) and properties.
+ * @param {string} tag
+ * @param {Record<string, any>} [props]
+ * @param {(Node | string)[]} children
+ */
+export function el(tag, props = {}, ...children) {
+  const node = Object.assign(document.createElement(tag), props);
+  for (const child of children) node.append(typeof child === "string" ? document.createTextNode(child) : child);
+  return node;
+}
+
+/**
+ * Replace a list's items.
+ * @param {HTMLElement} list
+ * @param {Node[]} items
+ */
+export function fill(list, items) {
+  list.replaceChildren(...items);
+}
+
+let toastTimer = 0;
+
+/** @param {string} message */
+export function toast(message) {
+  const box = $("toast");
+  box.textContent = message;
+  box.hidden = false;
+  clearTimeout(toastTimer);
+  toastTimer = window.setTimeout(() => (box.hidden = true), 4000);
+}
+
+/**
+ * Enable or disable the controls a role may use (class "edit": content edits, "stage":
+ * playback and staging).
+ * @param {boolean} edit
+ * @param {boolean} stage
+ */
+export function enableControls(edit, stage) {
+  for (const node of document.querySelectorAll(".edit")) /** @type {HTMLInputElement} */ (node).disabled = !edit;
+  for (const node of document.querySelectorAll(".stage")) /** @type {HTMLInputElement} */ (node).disabled = !stage;
+}
+
+/**
+ * Seconds as m:ss.s
+ * @param {number} t
+ */
+export function clock(t) {
+  const m = Math.floor(t / 60);
+  return `${m}:${(t - 60 * m).toFixed(1).padStart(4, "0")}`;
+}

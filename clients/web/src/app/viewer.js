@@ -1,0 +1,338 @@
+// The 3D view: one three.js mesh per scene node, tessellated locally from its Lattice surface,
+// with pins, incision lines, others' pointers, an orbit camera and the presenter's gizmo.
+//
+// Renders on demand (and every frame only while playback runs). Every level-of-detail swap and
+// every removal disposes the geometry it replaces, so renderer.info.memory stays flat.
+
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { TransformControls } from "three/addons/controls/TransformControls.js";
+
+/**
+ * @typedef {import("../lattice/tessellate.js").LatticeSurface} LatticeSurface
+ * @typedef {{patch: number, u: number, v: number}} SurfacePoint
+ * @typedef {object} NodeView
+ * @property {string} id
+ * @property {THREE.Group} group     world matrix of the node
+ * @property {THREE.Mesh} mesh
+ * @property {LatticeSurface} surface
+ * @property {number} diagonal
+ * @property {THREE.Group} overlays  pins, incisions, pointers (children of group)
+ */
+
+// Module-scope scratch, reused in hot paths.
+const _m = new THREE.Matrix4();
+const _v = new THREE.Vector3();
+const _ndc = new THREE.Vector2();
+const _ray = new THREE.Raycaster();
+
+/**
+ * Row-major 16 numbers to a THREE.Matrix4.
+ * @param {number[]} rows
+ * @param {THREE.Matrix4} [out]
+ */
+export function matrixFromRows(rows, out = new THREE.Matrix4()) {
+  // @ts-ignore: set takes exactly 16 numbers
+  return out.set(...rows);
+}
+
+/**
+ * THREE.Matrix4 to 16 row-major numbers with an exact affine last row.
+ * @param {THREE.Matrix4} m
+ */
+export function rowsFromMatrix(m) {
+  const e = m.elements; // column-major
+  return [e[0], e[4], e[8], e[12], e[1], e[5], e[9], e[13], e[2], e[6], e[10], e[14], 0, 0, 0, 1];
+}
+
+export class Viewer {
+  /** @param {HTMLCanvasElement} canvas */
+  constructor(canvas) {
+    this.canvas = canvas;
+    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+    this.scene = new THREE.Scene();
+    this.scene.background = new THREE.Color(0x20242b);
+    this.camera = new THREE.PerspectiveCamera(40, 1, 0.1, 1e5);
+    this.camera.position.set(0, -250, 120);
+    this.camera.up.set(0, 0, 1);
+    this.scene.add(new THREE.HemisphereLight(0xffffff, 0x404050, 1.6));
+    const key = new THREE.DirectionalLight(0xffffff, 1.8);
+    key.position.set(0.4, -0.3, 1);
+    this.camera.add(key);
+    this.scene.add(this.camera);
+    this.orbit = new OrbitControls(this.camera, canvas);
+    this.orbit.addEventListener("change", () => {
+      this.render();
+      this.onCamera?.();
+    });
+    this.gizmo = new TransformControls(this.camera, canvas);
+    this.gizmo.addEventListener("dragging-changed", (e) => {
+      this.orbit.enabled = !e.value;
+      if (!e.value) this.onDragEnd?.();
+    });
+    this.gizmo.addEventListener("objectChange", () => this.onDrag?.());
+    this.gizmo.addEventListener("change", () => this.render());
+    this.proxy = new THREE.Object3D();
+    this.scene.add(this.proxy, this.gizmo.getHelper());
+    /** @type {Map<string, NodeView>} */
+    this.nodes = new Map();
+    this.n = 4;
+    this.pending = false;
+    this.animate = false;
+    /** @type {(() => void) | undefined} */
+    this.onFrame = undefined;
+    /** @type {(() => void) | undefined} */
+    this.onCamera = undefined;
+    /** @type {(() => void) | undefined} */
+    this.onDrag = undefined;
+    /** @type {(() => void) | undefined} */
+    this.onDragEnd = undefined;
+    this.framed = false;
+    this.frames = 0;
+    this.pinGeometry = new THREE.SphereGeometry(1, 12, 8);
+    new ResizeObserver(() => this.resize()).observe(canvas);
+    this.resize();
+  }
+
+  resize() {
+    const w = this.canvas.clientWidth || 1;
+    const h = this.canvas.clientHeight || 1;
+    this.renderer.setSize(w, h, false);
+    this.camera.aspect = w / h;
+    this.camera.updateProjectionMatrix();
+    this.render();
+  }
+
+  /** Ask for a frame (coalesced into the next animation frame). */
+  render() {
+    if (this.pending) return;
+    this.pending = true;
+    requestAnimationFrame(() => {
+      this.pending = false;
+      this.onFrame?.();
+      this.renderer.render(this.scene, this.camera);
+      this.frames += 1;
+      if (this.animate) this.render();
+    });
+  }
+
+  /**
+   * Show a node's surface (replacing any previous one of that id).
+   * @param {string} id
+   * @param {LatticeSurface} surface
+   */
+  addNode(id, surface) {
+    this.removeNode(id);
+    const group = new THREE.Group();
+    group.matrixAutoUpdate = false;
+    const material = new THREE.MeshStandardMaterial({ roughness: 0.55, side: THREE.DoubleSide });
+    const mesh = new THREE.Mesh(new THREE.BufferGeometry(), material);
+    mesh.userData.node = id;
+    const overlays = new THREE.Group();
+    group.add(mesh, overlays);
+    this.scene.add(group);
+    const s = surface.scale;
+    /** @type {NodeView} */
+    const view = { id, group, mesh, surface, diagonal: s, overlays };
+    this.nodes.set(id, view);
+    this.tessellate(view);
+    return view;
+  }
+
+  /** @param {string} id */
+  removeNode(id) {
+    const view = this.nodes.get(id);
+    if (!view) return;
+    if (this.gizmo.object && this.selected === id) this.select(null);
+    view.mesh.geometry.dispose();
+    /** @type {THREE.Material} */ (view.mesh.material).dispose();
+    this.clearOverlays(view);
+    this.scene.remove(view.group);
+    this.nodes.delete(id);
+    this.render();
+  }
+
+  /** @param {NodeView} view */
+  clearOverlays(view) {
+    for (const child of [...view.overlays.children]) {
+      const line = /** @type {THREE.Line} */ (child);
+      if (child instanceof THREE.Line) {
+        line.geometry.dispose();
+        /** @type {THREE.Material} */ (line.material).dispose();
+      } else if (child instanceof THREE.Mesh) /** @type {THREE.Material} */ (child.material).dispose();
+      view.overlays.remove(child);
+    }
+  }
+
+  /**
+   * Tessellate one node at the current n into a fresh geometry; the old one is disposed.
+   * @param {NodeView} view
+   */
+  tessellate(view) {
+    const plan = view.surface.plan(this.n);
+    const geometry = new THREE.BufferGeometry();
+    const positions = new Float32Array(3 * plan.nSplit);
+    const normals = new Float32Array(3 * plan.nSplit);
+    view.surface.evaluateInto(this.n, positions, normals);
+    geometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
+    geometry.setAttribute("normal", new THREE.BufferAttribute(normals, 3));
+    geometry.setIndex(new THREE.BufferAttribute(plan.splitFaces, 1));
+    geometry.computeBoundingSphere();
+    view.mesh.geometry.dispose();
+    view.mesh.geometry = geometry;
+    this.render();
+  }
+
+  /**
+   * Re-evaluate positions in place after the lattice moved (warm path, same plan).
+   * @param {NodeView} view
+   */
+  refresh(view) {
+    const geometry = view.mesh.geometry;
+    const pos = /** @type {THREE.BufferAttribute} */ (geometry.getAttribute("position"));
+    const nor = /** @type {THREE.BufferAttribute} */ (geometry.getAttribute("normal"));
+    view.surface.evaluateInto(this.n, /** @type {Float32Array} */ (pos.array), /** @type {Float32Array} */ (nor.array));
+    pos.needsUpdate = true;
+    nor.needsUpdate = true;
+    geometry.computeBoundingSphere();
+    this.render();
+  }
+
+  /** @param {number} n */
+  setTessellation(n) {
+    this.n = n;
+    for (const view of this.nodes.values()) this.tessellate(view);
+  }
+
+  /** Triangles of every node at the current n (2 n^2 per sub-patch). */
+  triangleCount() {
+    let count = 0;
+    for (const view of this.nodes.values()) count += view.surface.plan(this.n).nTriangles;
+    return count;
+  }
+
+  /**
+   * Point on the current tessellation at sub-patch parameters, in the node's frame: the
+   * triangle of the (u, v) grid cell, interpolated, so pins lie on the rendered surface at
+   * every n.
+   * @param {NodeView} view
+   * @param {SurfacePoint} at
+   * @param {THREE.Vector3} out
+   * @param {number} [lift] offset along the normal, relative to the diagonal
+   */
+  surfacePoint(view, at, out, lift = 2e-3) {
+    const n = this.n;
+    const plan = view.surface.plan(n);
+    const pos = /** @type {Float32Array} */ (view.mesh.geometry.getAttribute("position").array);
+    const nor = /** @type {Float32Array} */ (view.mesh.geometry.getAttribute("normal").array);
+    const i = Math.min(Math.floor(at.u * n), n - 1);
+    const j = Math.min(Math.floor(at.v * n), n - 1);
+    const a = at.u * n - i;
+    const b = at.v * n - j;
+    // Triangles of cell (i, j): (00, 10, 11) where a >= b, else (00, 11, 01) (tessellate.js).
+    const t = 3 * (2 * ((at.patch * n + j) * n + i) + (a >= b ? 0 : 1));
+    const f = plan.splitFaces;
+    const w = a >= b ? [1 - a, a - b, b] : [1 - b, a, b - a];
+    out.set(0, 0, 0);
+    _v.set(0, 0, 0);
+    for (let k = 0; k < 3; k++) {
+      const r = 3 * f[t + k];
+      out.x += w[k] * pos[r];
+      out.y += w[k] * pos[r + 1];
+      out.z += w[k] * pos[r + 2];
+      _v.x += w[k] * nor[r];
+      _v.y += w[k] * nor[r + 1];
+      _v.z += w[k] * nor[r + 2];
+    }
+    // Lift overlays a hair off the surface so they are not hidden in it.
+    return out.addScaledVector(_v.normalize(), lift * view.diagonal);
+  }
+
+  /**
+   * The surface point under a canvas position: ray pick on the triangles, refined by
+   * projection onto the exact surface.
+   * @param {number} x client pixels
+   * @param {number} y
+   * @returns {{node: string, patch: number, u: number, v: number, distance: number} | null}
+   *   distance: from the ray hit to the surface, relative to the model's diagonal
+   */
+  pick(x, y) {
+    const rect = this.canvas.getBoundingClientRect();
+    _ndc.set(((x - rect.left) / rect.width) * 2 - 1, -((y - rect.top) / rect.height) * 2 + 1);
+    const ray = _ray;
+    ray.setFromCamera(_ndc, this.camera);
+    const meshes = [...this.nodes.values()].filter((view) => view.group.visible).map((view) => view.mesh);
+    const hit = ray.intersectObjects(meshes, false)[0];
+    if (!hit) return null;
+    const view = /** @type {NodeView} */ (this.nodes.get(hit.object.userData.node));
+    const local = hit.point.clone().applyMatrix4(_m.copy(view.group.matrixWorld).invert());
+    const found = view.surface.project([local.x, local.y, local.z]);
+    return {
+      node: view.id,
+      patch: found.patch[0],
+      u: found.u[0],
+      v: found.v[0],
+      distance: found.distance[0] / view.diagonal,
+    };
+  }
+
+  /**
+   * Replace a node's overlays: pins at annotation anchors, incision polylines, pointers.
+   * @param {NodeView} view
+   * @param {{at: SurfacePoint, color: number, scale?: number}[]} pins
+   * @param {{points: SurfacePoint[], closed: boolean}[]} lines
+   */
+  setOverlays(view, pins, lines) {
+    this.clearOverlays(view);
+    for (const pin of pins) {
+      const mesh = new THREE.Mesh(this.pinGeometry, new THREE.MeshBasicMaterial({ color: pin.color }));
+      this.surfacePoint(view, pin.at, mesh.position);
+      mesh.scale.setScalar((pin.scale ?? 0.012) * view.diagonal);
+      view.overlays.add(mesh);
+    }
+    for (const line of lines) {
+      const points = line.points.map((at) => this.surfacePoint(view, at, new THREE.Vector3()));
+      const geometry = new THREE.BufferGeometry().setFromPoints(points);
+      const material = new THREE.LineBasicMaterial({ color: 0xff3b30 });
+      view.overlays.add(line.closed ? new THREE.LineLoop(geometry, material) : new THREE.Line(geometry, material));
+    }
+    this.render();
+  }
+
+  /**
+   * Attach the gizmo to a node (null detaches).
+   * @param {string | null} id
+   * @param {"translate" | "rotate"} [mode]
+   */
+  select(id, mode = "translate") {
+    this.selected = id;
+    const view = id === null ? undefined : this.nodes.get(id);
+    if (!view) {
+      this.gizmo.detach();
+      this.render();
+      return;
+    }
+    view.group.matrixWorld.decompose(this.proxy.position, this.proxy.quaternion, this.proxy.scale);
+    this.gizmo.setMode(mode);
+    this.gizmo.attach(this.proxy);
+    this.render();
+  }
+
+  /** Frame the camera on everything shown, once, when the first model arrives. */
+  frameAll() {
+    const box = new THREE.Box3();
+    for (const view of this.nodes.values()) box.expandByObject(view.group);
+    if (box.isEmpty()) return;
+    const centre = box.getCenter(new THREE.Vector3());
+    const radius = box.getSize(_v).length() / 2;
+    const distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2));
+    this.orbit.target.copy(centre);
+    this.camera.position.copy(centre).add(new THREE.Vector3(0, -distance, 0.35 * distance));
+    this.camera.near = distance / 100;
+    this.camera.far = distance * 100;
+    this.camera.updateProjectionMatrix();
+    this.orbit.update();
+    this.framed = true;
+  }
+}
