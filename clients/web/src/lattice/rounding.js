@@ -28,7 +28,6 @@ import { LatticeMeshError, buildTopology } from "./topology.js";
  * @property {number} nPatches  P
  * @property {Int32Array} patchFaces  (4P) M1 faces at corners (0,0), (1,0), (1,1), (0,1)
  * @property {Int32Array} patchEdges  (4P) M1 edges of the sides v=0, u=1, v=1, u=0
- * @property {Int32Array} patchLatticeFace (P) lattice face of each sub-patch
  * @property {Topology} m1       M1 with its ghost ring
  * @property {number} nRealM1Faces  M1 faces before the ghost quads
  * @property {Int32Array} ghostKey     (F1) canonical id of ghost faces, -1 for real faces
@@ -212,12 +211,6 @@ export function buildStencil(mesh) {
   }
   const vertexPoint = selectRows(centroid, vertexFace);
 
-  const latticeFace = new Int32Array(nPoints);
-  for (let h = 0; h < H; h++) latticeFace[h] = top.heFace[h];
-  for (let r = 0; r < nCut; r++) {
-    latticeFace[H + 2 * r] = top.heFace[cutHe[r]];
-    latticeFace[H + 2 * r + 1] = top.heFace[cutHe[r]];
-  }
   return {
     control,
     m1Point: w1Full,
@@ -228,7 +221,6 @@ export function buildStencil(mesh) {
     nPatches: patchVertexCount,
     patchFaces: patches.faces,
     patchEdges: patches.edges,
-    patchLatticeFace: latticeFace,
     m1,
     nRealM1Faces: nRealFaces,
     ghostKey,

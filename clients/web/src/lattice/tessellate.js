@@ -23,11 +23,7 @@ import { multiplyPoints } from "./sparse.js";
  * @property {Float64Array} W      (20 S) Gregory basis at every grid sample, S = (n+1)^2
  * @property {Float64Array} Wu     (20 S) d/du
  * @property {Float64Array} Wv     (20 S) d/dv
- * @property {Int32Array} homeOrder      (nSplit) split vertices grouped by home patch
- * @property {Int32Array} patchHomeStart (P+1) start of each patch's run in homeOrder
- * @property {Int32Array} homeRow    (nSplit) per step of homeOrder: 8 j of its sample
- *   s = j (n+1) + i (into bernstein)
- * @property {Int32Array} homeColumn (nSplit) per step: 24 i (into evaluateInto's column rows)
+ * @property {Int32Array} homeAt (P S) split vertex whose home each grid sample is, or -1
  * @property {Float64Array} gridU  (S)
  * @property {Float64Array} gridV  (S)
  * @property {Int32Array} homePatch  (nSplit) where each split vertex is evaluated
@@ -151,15 +147,9 @@ export function buildPlan(stencil, n) {
   }
   for (let k = 0; k < splitFaces.length; k++) faces[k] = weld[splitFaces[k]];
 
-  // Evaluation order: split vertices grouped by home patch (each patch's net is read once).
+  // The split vertex whose home each grid sample is, -1 where none (evaluated once each).
   const homeAt = new Int32Array(P * S).fill(-1);
   for (let r = 0; r < nSplit; r++) homeAt[first[r]] = r;
-  const homeOrder = new Int32Array(nSplit);
-  const patchHomeStart = new Int32Array(P + 1);
-  for (let flat = 0, h = 0; flat < P * S; flat++) {
-    if (homeAt[flat] >= 0) homeOrder[h++] = homeAt[flat];
-    if ((flat + 1) % S === 0) patchHomeStart[(flat + 1) / S] = h;
-  }
   const basis = gridBasis(n);
   const bernstein = new Float64Array(8 * n1);
   for (let i = 0; i < n1; i++) {
@@ -171,14 +161,6 @@ export function buildPlan(stencil, n) {
     );
     bernstein.set([-3 * c * c, 3 * c * c - 6 * t * c, 6 * t * c - 3 * t * t, 3 * t * t], 8 * i + 4);
   }
-  // Per evaluation step h: offsets of its grid row (8 j, into bernstein) and column (24 i).
-  const homeRow = new Int32Array(nSplit);
-  const homeColumn = new Int32Array(nSplit);
-  for (let h = 0; h < nSplit; h++) {
-    const s = homeSample[homeOrder[h]];
-    homeRow[h] = 8 * Math.floor(s / n1);
-    homeColumn[h] = 24 * (s % n1);
-  }
   return {
     n,
     nSplit,
@@ -188,10 +170,7 @@ export function buildPlan(stencil, n) {
     W: basis.W,
     Wu: basis.Wu,
     Wv: basis.Wv,
-    homeOrder,
-    patchHomeStart,
-    homeRow,
-    homeColumn,
+    homeAt,
     gridU: basis.u,
     gridV: basis.v,
     homePatch,
@@ -357,85 +336,126 @@ export class LatticeSurface {
    */
   evaluateInto(n, positions, normals) {
     const plan = this.plan(n);
-    const { bernstein: B, W, Wu, Wv, homeOrder, patchHomeStart, homeSample, homeRow, homeColumn } = plan;
+    const { bernstein: B, W, Wu, Wv, homeAt } = plan;
     const n1 = n + 1;
-    if (_R.length < 24 * n1) _R = new Float64Array(24 * n1);
+    const S = n1 * n1;
     if (_bad.length < plan.nSplit) _bad = new Int32Array(plan.nSplit);
-    const R = _R;
     const bad = _bad;
     let nBad = 0;
     const C = this.control;
     const tiny = REGULAR_TOLERANCE * this.scale;
     const floor2 = this.normalFloor * this.normalFloor;
     for (let p = 0, P = this.stencil.nPatches; p < P; p++) {
-      const h0 = patchHomeStart[p];
-      const h1 = patchHomeStart[p + 1];
-      if (h0 === h1) continue;
       const cb = 60 * p;
       // Where f_u == f_v in all four inner slots (every M1 vertex surrounded by quads: most of
       // a quad-dominant lattice) the Gregory patch is the bicubic Bezier patch of its 16-point
-      // net, a tensor product: rows R_j(u) once per grid column, then 4 terms per sample.
+      // net, a tensor product: per grid row j, the net's columns combined in v (p: values,
+      // q: d/dv), then 4 terms per sample.
       let gap = 0;
       for (let k = 0; k < 4; k++) {
         const a = cb + 3 * INNER_SLOTS[k];
         const b = cb + 48 + 3 * k;
-        gap = Math.max(gap, Math.abs(C[a] - C[b]), Math.abs(C[a + 1] - C[b + 1]));
-        gap = Math.max(gap, Math.abs(C[a + 2] - C[b + 2]));
+        gap = Math.max(gap, Math.abs(C[a] - C[b]), Math.abs(C[a + 1] - C[b + 1]), Math.abs(C[a + 2] - C[b + 2]));
       }
-      if (gap > tiny) {
-        nBad = gregorySamples(C, cb, W, Wu, Wv, homeOrder, homeSample, h0, h1, positions, normals, floor2, bad, nBad);
-        continue;
-      }
-      for (let j = 0; j < 4; j++) {
-        const s0 = cb + 12 * j;
-        for (let c = 0; c < 3; c++) {
-          const b0 = C[s0 + c];
-          const b1 = C[s0 + 3 + c];
-          const b2 = C[s0 + 6 + c];
-          const b3 = C[s0 + 9 + c];
-          for (let i = 0, o = 3 * j + c; i < n1; i++, o += 24) {
-            const q = 8 * i;
-            R[o] = B[q] * b0 + B[q + 1] * b1 + B[q + 2] * b2 + B[q + 3] * b3;
-            R[o + 12] = B[q + 4] * b0 + B[q + 5] * b1 + B[q + 6] * b2 + B[q + 7] * b3;
+      const regular = gap <= tiny;
+      for (let j = 0, s = 0, home = p * S; j < n1; j++) {
+        const a0 = B[8 * j];
+        const a1 = B[8 * j + 1];
+        const a2 = B[8 * j + 2];
+        const a3 = B[8 * j + 3];
+        const d0 = B[8 * j + 4];
+        const d1 = B[8 * j + 5];
+        const d2 = B[8 * j + 6];
+        const d3 = B[8 * j + 7];
+      const p0x = a0 * C[cb + 0] + a1 * C[cb + 12] + a2 * C[cb + 24] + a3 * C[cb + 36];
+      const p0y = a0 * C[cb + 1] + a1 * C[cb + 13] + a2 * C[cb + 25] + a3 * C[cb + 37];
+      const p0z = a0 * C[cb + 2] + a1 * C[cb + 14] + a2 * C[cb + 26] + a3 * C[cb + 38];
+      const p1x = a0 * C[cb + 3] + a1 * C[cb + 15] + a2 * C[cb + 27] + a3 * C[cb + 39];
+      const p1y = a0 * C[cb + 4] + a1 * C[cb + 16] + a2 * C[cb + 28] + a3 * C[cb + 40];
+      const p1z = a0 * C[cb + 5] + a1 * C[cb + 17] + a2 * C[cb + 29] + a3 * C[cb + 41];
+      const p2x = a0 * C[cb + 6] + a1 * C[cb + 18] + a2 * C[cb + 30] + a3 * C[cb + 42];
+      const p2y = a0 * C[cb + 7] + a1 * C[cb + 19] + a2 * C[cb + 31] + a3 * C[cb + 43];
+      const p2z = a0 * C[cb + 8] + a1 * C[cb + 20] + a2 * C[cb + 32] + a3 * C[cb + 44];
+      const p3x = a0 * C[cb + 9] + a1 * C[cb + 21] + a2 * C[cb + 33] + a3 * C[cb + 45];
+      const p3y = a0 * C[cb + 10] + a1 * C[cb + 22] + a2 * C[cb + 34] + a3 * C[cb + 46];
+      const p3z = a0 * C[cb + 11] + a1 * C[cb + 23] + a2 * C[cb + 35] + a3 * C[cb + 47];
+      const q0x = d0 * C[cb + 0] + d1 * C[cb + 12] + d2 * C[cb + 24] + d3 * C[cb + 36];
+      const q0y = d0 * C[cb + 1] + d1 * C[cb + 13] + d2 * C[cb + 25] + d3 * C[cb + 37];
+      const q0z = d0 * C[cb + 2] + d1 * C[cb + 14] + d2 * C[cb + 26] + d3 * C[cb + 38];
+      const q1x = d0 * C[cb + 3] + d1 * C[cb + 15] + d2 * C[cb + 27] + d3 * C[cb + 39];
+      const q1y = d0 * C[cb + 4] + d1 * C[cb + 16] + d2 * C[cb + 28] + d3 * C[cb + 40];
+      const q1z = d0 * C[cb + 5] + d1 * C[cb + 17] + d2 * C[cb + 29] + d3 * C[cb + 41];
+      const q2x = d0 * C[cb + 6] + d1 * C[cb + 18] + d2 * C[cb + 30] + d3 * C[cb + 42];
+      const q2y = d0 * C[cb + 7] + d1 * C[cb + 19] + d2 * C[cb + 31] + d3 * C[cb + 43];
+      const q2z = d0 * C[cb + 8] + d1 * C[cb + 20] + d2 * C[cb + 32] + d3 * C[cb + 44];
+      const q3x = d0 * C[cb + 9] + d1 * C[cb + 21] + d2 * C[cb + 33] + d3 * C[cb + 45];
+      const q3y = d0 * C[cb + 10] + d1 * C[cb + 22] + d2 * C[cb + 34] + d3 * C[cb + 46];
+      const q3z = d0 * C[cb + 11] + d1 * C[cb + 23] + d2 * C[cb + 35] + d3 * C[cb + 47];
+        for (let i = 0; i < n1; i++, s++, home++) {
+          const r = homeAt[home];
+          if (r < 0) continue;
+          let x = 0;
+          let y = 0;
+          let z = 0;
+          let ux = 0;
+          let uy = 0;
+          let uz = 0;
+          let vx = 0;
+          let vy = 0;
+          let vz = 0;
+          if (regular) {
+            const b0 = B[8 * i];
+            const b1 = B[8 * i + 1];
+            const b2 = B[8 * i + 2];
+            const b3 = B[8 * i + 3];
+            const e0 = B[8 * i + 4];
+            const e1 = B[8 * i + 5];
+            const e2 = B[8 * i + 6];
+            const e3 = B[8 * i + 7];
+            x = b0 * p0x + b1 * p1x + b2 * p2x + b3 * p3x;
+            y = b0 * p0y + b1 * p1y + b2 * p2y + b3 * p3y;
+            z = b0 * p0z + b1 * p1z + b2 * p2z + b3 * p3z;
+            ux = e0 * p0x + e1 * p1x + e2 * p2x + e3 * p3x;
+            uy = e0 * p0y + e1 * p1y + e2 * p2y + e3 * p3y;
+            uz = e0 * p0z + e1 * p1z + e2 * p2z + e3 * p3z;
+            vx = b0 * q0x + b1 * q1x + b2 * q2x + b3 * q3x;
+            vy = b0 * q0y + b1 * q1y + b2 * q2y + b3 * q3y;
+            vz = b0 * q0z + b1 * q1z + b2 * q2z + b3 * q3z;
+          } else {
+            for (let k = 0, w = 20 * s, c = cb; k < 20; k++, w++, c += 3) {
+              const cx = C[c];
+              const cy = C[c + 1];
+              const cz = C[c + 2];
+              x += W[w] * cx;
+              y += W[w] * cy;
+              z += W[w] * cz;
+              ux += Wu[w] * cx;
+              uy += Wu[w] * cy;
+              uz += Wu[w] * cz;
+              vx += Wv[w] * cx;
+              vy += Wv[w] * cy;
+              vz += Wv[w] * cz;
+            }
           }
-        }
-      }
-      for (let h = h0; h < h1; h++) {
-        const r = homeOrder[h];
-        const q = homeRow[h];
-        const o = homeColumn[h];
-        const v0 = B[q];
-        const v1 = B[q + 1];
-        const v2 = B[q + 2];
-        const v3 = B[q + 3];
-        const w0 = B[q + 4];
-        const w1 = B[q + 5];
-        const w2 = B[q + 6];
-        const w3 = B[q + 7];
-        const ux = v0 * R[o + 12] + v1 * R[o + 15] + v2 * R[o + 18] + v3 * R[o + 21];
-        const uy = v0 * R[o + 13] + v1 * R[o + 16] + v2 * R[o + 19] + v3 * R[o + 22];
-        const uz = v0 * R[o + 14] + v1 * R[o + 17] + v2 * R[o + 20] + v3 * R[o + 23];
-        const vx = w0 * R[o] + w1 * R[o + 3] + w2 * R[o + 6] + w3 * R[o + 9];
-        const vy = w0 * R[o + 1] + w1 * R[o + 4] + w2 * R[o + 7] + w3 * R[o + 10];
-        const vz = w0 * R[o + 2] + w1 * R[o + 5] + w2 * R[o + 8] + w3 * R[o + 11];
-        const out = 3 * r;
-        positions[out] = v0 * R[o] + v1 * R[o + 3] + v2 * R[o + 6] + v3 * R[o + 9];
-        positions[out + 1] = v0 * R[o + 1] + v1 * R[o + 4] + v2 * R[o + 7] + v3 * R[o + 10];
-        positions[out + 2] = v0 * R[o + 2] + v1 * R[o + 5] + v2 * R[o + 8] + v3 * R[o + 11];
-        const nx = uy * vz - uz * vy;
-        const ny = uz * vx - ux * vz;
-        const nz = ux * vy - uy * vx;
-        const length2 = nx * nx + ny * ny + nz * nz;
-        const sum = ux * ux + uy * uy + uz * uz + vx * vx + vy * vy + vz * vz;
-        // The clear-pass half of `usable`, inline; anything doubtful takes the exact test.
-        if ((length2 > 4e-16 * sum * sum && sum > floor2) ||
-          usable(nx, ny, nz, ux * ux + uy * uy + uz * uz, vx * vx + vy * vy + vz * vz, floor2)) {
-          const inv = 1 / Math.sqrt(length2);
-          normals[out] = nx * inv;
-          normals[out + 1] = ny * inv;
-          normals[out + 2] = nz * inv;
-        } else {
-          bad[nBad++] = r;
+          const out = 3 * r;
+          positions[out] = x;
+          positions[out + 1] = y;
+          positions[out + 2] = z;
+          const nx = uy * vz - uz * vy;
+          const ny = uz * vx - ux * vz;
+          const nz = ux * vy - uy * vx;
+          const length2 = nx * nx + ny * ny + nz * nz;
+          const sum = ux * ux + uy * uy + uz * uz + vx * vx + vy * vy + vz * vz;
+          // The clear pass of `unitCross` without square roots (a2 + b2 <= (|a| + |b|)^2 <=
+          // 2 (a2 + b2)); anything doubtful is settled in #fixNormals.
+          if (length2 > 4e-16 * sum * sum && sum > floor2) {
+            const inv = 1 / Math.sqrt(length2);
+            normals[out] = nx * inv;
+            normals[out + 1] = ny * inv;
+            normals[out + 2] = nz * inv;
+          } else {
+            bad[nBad++] = r;
+          }
         }
       }
     }
@@ -445,8 +465,8 @@ export class LatticeSurface {
 
   /**
    * Normals the grid pass could not settle: sub-patch corners take the exact M1-face normal
-   * (T1 x T2) where that is usable; the rest of the degenerate du x dv (listed in _bad) take
-   * du x dv a small step inside the patch.
+   * (T1 x T2) where that is usable; the other doubtful du x dv (listed in _bad) are tested
+   * exactly, and where they are degenerate take du x dv a small step inside the patch.
    * @param {TessellationPlan} plan
    * @param {Float32Array | Float64Array} normals
    * @param {number} nBad
@@ -454,27 +474,12 @@ export class LatticeSurface {
   #fixNormals(plan, normals, nBad) {
     const T1 = this.tangent1;
     const T2 = this.tangent2;
-    const floor2 = this.normalFloor * this.normalFloor;
     const { cornerRows, cornerFaces } = plan;
     if (_settled.length < plan.nSplit) _settled = new Int32Array(plan.nSplit);
     const stamp = ++_stamp;
     for (let k = 0; k < cornerRows.length; k++) {
       const e = 3 * cornerFaces[k];
-      const ax = T1[e];
-      const ay = T1[e + 1];
-      const az = T1[e + 2];
-      const bx = T2[e];
-      const by = T2[e + 1];
-      const bz = T2[e + 2];
-      const nx = ay * bz - az * by;
-      const ny = az * bx - ax * bz;
-      const nz = ax * by - ay * bx;
-      if (usable(nx, ny, nz, ax * ax + ay * ay + az * az, bx * bx + by * by + bz * bz, floor2)) {
-        const o = 3 * cornerRows[k];
-        const inv = 1 / Math.sqrt(nx * nx + ny * ny + nz * nz);
-        normals[o] = nx * inv;
-        normals[o + 1] = ny * inv;
-        normals[o + 2] = nz * inv;
+      if (unitCross(T1[e], T1[e + 1], T1[e + 2], T2[e], T2[e + 1], T2[e + 2], this.normalFloor, normals, 3 * cornerRows[k])) {
         _settled[cornerRows[k]] = stamp;
       }
     }
@@ -482,12 +487,7 @@ export class LatticeSurface {
       const r = _bad[k];
       if (_settled[r] === stamp) continue;
       const s = plan.homeSample[r];
-      offsetNormal(this.control, plan.homePatch[r], plan.gridU[s], plan.gridV[s], _n);
-      const len = Math.sqrt(_n[0] * _n[0] + _n[1] * _n[1] + _n[2] * _n[2]);
-      const inv = len > 0 ? 1 / len : 1;
-      normals[3 * r] = _n[0] * inv;
-      normals[3 * r + 1] = _n[1] * inv;
-      normals[3 * r + 2] = _n[2] * inv;
+      surfaceNormal(this.control, plan.homePatch[r], plan.gridU[s], plan.gridV[s], this.normalFloor, normals, 3 * r);
     }
   }
 
@@ -545,19 +545,6 @@ export class LatticeSurface {
   }
 
   /**
-   * Point and first derivatives of sub-patch `patch` at (u, v), into out (9 values:
-   * point, d/du, d/dv).
-   * @param {number} patch
-   * @param {number} u
-   * @param {number} v
-   * @param {Float64Array} out
-   */
-  derivativesAt(patch, u, v, out) {
-    derivatives(this.control, patch, u, v, out);
-    return out;
-  }
-
-  /**
    * Points (3S) and unit normals (3S) at sub-patch parameters (batched).
    * @param {ArrayLike<number>} patch (S) sub-patch indices in [0, nPatches)
    * @param {ArrayLike<number>} u (S) in [0, 1]
@@ -570,20 +557,8 @@ export class LatticeSurface {
     const S = patch.length;
     const points = new Float64Array(3 * S);
     const normals = new Float64Array(3 * S);
-    const d = new Float64Array(9);
     for (let s = 0; s < S; s++) {
-      derivatives(this.control, patch[s], u[s], v[s], d);
-      let nx = d[4] * d[8] - d[5] * d[7];
-      let ny = d[5] * d[6] - d[3] * d[8];
-      let nz = d[3] * d[7] - d[4] * d[6];
-      if (!nondegenerate(nx, ny, nz, d[3], d[4], d[5], d[6], d[7], d[8], this.normalFloor)) {
-        offsetNormal(this.control, patch[s], u[s], v[s], _n);
-        [nx, ny, nz] = _n;
-      }
-      const len = Math.sqrt(nx * nx + ny * ny + nz * nz);
-      const inv = len > 0 ? 1 / len : 1;
-      points.set([d[0], d[1], d[2]], 3 * s);
-      normals.set([nx * inv, ny * inv, nz * inv], 3 * s);
+      surfaceNormal(this.control, patch[s], u[s], v[s], this.normalFloor, normals, 3 * s, points);
     }
     return { points, normals };
   }
@@ -684,78 +659,10 @@ export class LatticeSurface {
   }
 }
 
-/**
- * Evaluate the home samples h0..h1 of one sub-patch (control points at C[cb..cb+60]) with the
- * full 20-point Gregory basis; degenerate normals are listed in `bad`. Returns the new count.
- * @param {Float64Array} C
- * @param {number} cb
- * @param {Float64Array} W
- * @param {Float64Array} Wu
- * @param {Float64Array} Wv
- * @param {Int32Array} homeOrder
- * @param {Int32Array} homeSample
- * @param {number} h0
- * @param {number} h1
- * @param {Float32Array | Float64Array} positions
- * @param {Float32Array | Float64Array} normals
- * @param {number} floor2
- * @param {Int32Array} bad
- * @param {number} nBad
- */
-function gregorySamples(C, cb, W, Wu, Wv, homeOrder, homeSample, h0, h1, positions, normals, floor2, bad, nBad) {
-  for (let h = h0; h < h1; h++) {
-    const r = homeOrder[h];
-    const w = 20 * homeSample[r];
-    let x = 0;
-    let y = 0;
-    let z = 0;
-    let ux = 0;
-    let uy = 0;
-    let uz = 0;
-    let vx = 0;
-    let vy = 0;
-    let vz = 0;
-    for (let k = 0; k < 20; k++) {
-      const c = cb + 3 * k;
-      const cx = C[c];
-      const cy = C[c + 1];
-      const cz = C[c + 2];
-      x += W[w + k] * cx;
-      y += W[w + k] * cy;
-      z += W[w + k] * cz;
-      ux += Wu[w + k] * cx;
-      uy += Wu[w + k] * cy;
-      uz += Wu[w + k] * cz;
-      vx += Wv[w + k] * cx;
-      vy += Wv[w + k] * cy;
-      vz += Wv[w + k] * cz;
-    }
-    const out = 3 * r;
-    positions[out] = x;
-    positions[out + 1] = y;
-    positions[out + 2] = z;
-    const nx = uy * vz - uz * vy;
-    const ny = uz * vx - ux * vz;
-    const nz = ux * vy - uy * vx;
-    if (usable(nx, ny, nz, ux * ux + uy * uy + uz * uz, vx * vx + vy * vy + vz * vz, floor2)) {
-      const inv = 1 / Math.sqrt(nx * nx + ny * ny + nz * nz);
-      normals[out] = nx * inv;
-      normals[out + 1] = ny * inv;
-      normals[out + 2] = nz * inv;
-    } else {
-      bad[nBad++] = r;
-    }
-  }
-  return nBad;
-}
-
-// Module-scope scratch (no allocation in hot loops): grid-column rows of evaluateInto, and the
-// rare offset-normal path.
-let _R = new Float64Array(24 * 17);
+// Module-scope scratch (no allocation per frame) of evaluateInto and the point evaluations.
 let _bad = new Int32Array(0);
 let _settled = new Int32Array(0);
 let _stamp = 0;
-const _n = new Float64Array(3);
 const _d = new Float64Array(9);
 const _W = new Float64Array(20);
 const _Wu = new Float64Array(20);
@@ -783,38 +690,14 @@ function derivatives(C, p, u, v, out) {
 }
 
 /**
- * du x dv a small step toward the patch centre, where it vanishes at (u, v) (note 2.5).
- * @param {Float64Array} C
- * @param {number} p
- * @param {number} u
- * @param {number} v
- * @param {Float64Array} out (3)
+ * Write the unit a x b into out[o..o+2] if it is usable, and say whether it was: not small
+ * against (|a| + |b|)^2 (relative to the sum, so that a vanishing cross-boundary derivative
+ * counts as degenerate even when round-off leaves it a direction), and |a| + |b| above `floor`,
+ * so that vectors which are pure round-off (both derivatives vanish where a weight-0 corner
+ * collapses a face) never fix a normal. The Python core lacks the floor and takes such
+ * round-off directions; the golden tests leave those vertices out of the normal comparison.
  */
-function offsetNormal(C, p, u, v, out, step = 1e-3) {
-  const du = 0.5 - u;
-  const dv = 0.5 - v;
-  let length = Math.hypot(du, dv);
-  if (!(length > 0)) length = 1;
-  const uu = Math.min(Math.max(u + (step * du) / length, 0), 1);
-  const vv = Math.min(Math.max(v + (step * dv) / length, 0), 1);
-  derivatives(C, p, uu, vv, _d);
-  out[0] = _d[4] * _d[8] - _d[5] * _d[7];
-  out[1] = _d[5] * _d[6] - _d[3] * _d[8];
-  out[2] = _d[3] * _d[7] - _d[4] * _d[6];
-}
-
-/**
- * n = a x b is usable: not small against (|a| + |b|)^2 (relative to the sum, so that a
- * vanishing cross-boundary derivative counts as degenerate even when round-off leaves it a
- * direction), and |a| + |b| above `floor`, so that vectors which are pure round-off (both
- * derivatives vanish where a weight-0 corner collapses a face) never fix a normal. The Python
- * core lacks the floor and takes such round-off directions; the golden tests leave those
- * vertices out of the normal comparison.
- */
-function nondegenerate(
-  /** @type {number} */ nx,
-  /** @type {number} */ ny,
-  /** @type {number} */ nz,
+function unitCross(
   /** @type {number} */ ax,
   /** @type {number} */ ay,
   /** @type {number} */ az,
@@ -822,34 +705,54 @@ function nondegenerate(
   /** @type {number} */ by,
   /** @type {number} */ bz,
   /** @type {number} */ floor,
+  /** @type {Float32Array | Float64Array} */ out,
+  /** @type {number} */ o,
 ) {
+  const nx = ay * bz - az * by;
+  const ny = az * bx - ax * bz;
+  const nz = ax * by - ay * bx;
   const scale = Math.sqrt(ax * ax + ay * ay + az * az) + Math.sqrt(bx * bx + by * by + bz * bz);
   const length2 = nx * nx + ny * ny + nz * nz;
   const s2 = scale * scale;
-  return length2 > 1e-16 * s2 * s2 && length2 > 0 && scale > floor;
+  if (!(length2 > 1e-16 * s2 * s2 && length2 > 0 && scale > floor)) return false;
+  const inv = 1 / Math.sqrt(length2);
+  out[o] = nx * inv;
+  out[o + 1] = ny * inv;
+  out[o + 2] = nz * inv;
+  return true;
 }
 
 /**
- * `nondegenerate` from squared lengths a2 = |a|^2, b2 = |b|^2 and floor2 = floor^2, without
- * square roots on the common path: since a2 + b2 <= (|a| + |b|)^2 <= 2 (a2 + b2), a clear
- * pass or fail is decided from a2 + b2 and only the narrow band in between takes the roots.
+ * Point (into points[o..o+2], if given) and unit normal of sub-patch p at (u, v): du x dv, or
+ * where that is degenerate du x dv a small step toward the patch centre (note 2.5).
+ * @param {Float64Array} C
+ * @param {number} p
+ * @param {number} u
+ * @param {number} v
+ * @param {number} floor
+ * @param {Float32Array | Float64Array} normals
+ * @param {number} o
+ * @param {Float64Array} [points]
  */
-function usable(
-  /** @type {number} */ nx,
-  /** @type {number} */ ny,
-  /** @type {number} */ nz,
-  /** @type {number} */ a2,
-  /** @type {number} */ b2,
-  /** @type {number} */ floor2,
-) {
-  const length2 = nx * nx + ny * ny + nz * nz;
-  const sum = a2 + b2;
-  if (length2 > 4e-16 * sum * sum && sum > floor2) return true;
-  if (!(length2 > 1e-16 * sum * sum) || !(2 * sum > floor2)) return false;
-  const scale = Math.sqrt(a2) + Math.sqrt(b2);
-  const s2 = scale * scale;
-  return length2 > 1e-16 * s2 * s2 && scale > Math.sqrt(floor2);
+function surfaceNormal(C, p, u, v, floor, normals, o, points) {
+  derivatives(C, p, u, v, _d);
+  points?.set(_d.subarray(0, 3), o);
+  if (unitCross(_d[3], _d[4], _d[5], _d[6], _d[7], _d[8], floor, normals, o)) return;
+  const du = 0.5 - u;
+  const dv = 0.5 - v;
+  const length = Math.hypot(du, dv) || 1;
+  derivatives(C, p, clamp01(u + (1e-3 * du) / length), clamp01(v + (1e-3 * dv) / length), _d);
+  const nx = _d[4] * _d[8] - _d[5] * _d[7];
+  const ny = _d[5] * _d[6] - _d[3] * _d[8];
+  const nz = _d[3] * _d[7] - _d[4] * _d[6];
+  const inv = 1 / (Math.sqrt(nx * nx + ny * ny + nz * nz) || 1);
+  normals[o] = nx * inv;
+  normals[o + 1] = ny * inv;
+  normals[o + 2] = nz * inv;
 }
+
+/** @param {number} t */
+const clamp01 = (t) => Math.min(Math.max(t, 0), 1);
 
 /** Inner slots (1,1), (2,1), (2,2), (1,2) whose f_u partners are slots 16..19. */
 const INNER_SLOTS = [5, 6, 10, 9];
@@ -967,8 +870,8 @@ function gaussNewton(C, p, u, v, x, y, z, iterations) {
     const ok = det > 1e-14 * scale * scale;
     const stepU = ok ? (c * gu - b * gv) / det : gu / scale;
     const stepV = ok ? (a * gv - b * gu) / det : gv / scale;
-    const nu = Math.min(Math.max(u + stepU, 0), 1);
-    const nv = Math.min(Math.max(v + stepV, 0), 1);
+    const nu = clamp01(u + stepU);
+    const nv = clamp01(v + stepV);
     const moved = Math.abs(nu - u) + Math.abs(nv - v);
     u = nu;
     v = nv;
