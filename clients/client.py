@@ -12,6 +12,12 @@ its original client seq, which the server applies exactly once.
 Models are fetched once per sha256 over HTTP and tessellated locally at the client's level of
 detail ``n`` (``lattice_core.round_mesh(mesh).tessellate(n)``), cached per (model, n) and per
 node for lattice edits; changing ``n`` re-tessellates without downloading anything.
+
+``SessionClient.from_player(player)`` is the same mirror without a transport: a
+:class:`replay.player.Player` feeds it (its ops as ``op`` events, its jumps as ``snapshot``
+events), models come from the recording, and :meth:`SessionClient.server_now` is the recorded
+session's time at the player's position, so code written for a live session (the viewer, bots
+that only watch) runs unchanged on a recording. It cannot send ops.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import random
 import secrets
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit, urlunsplit
 
 import aiohttp
@@ -42,6 +48,9 @@ from session.protocol import (
     encode_frame,
 )
 from session.scene import EMPTY_SCENE, Node, Scene, apply, scene_from_wire, scene_hash
+
+if TYPE_CHECKING:
+    from replay.player import Player
 
 log = logging.getLogger("lattice.client")
 
@@ -120,8 +129,9 @@ class SessionClient:
 
     Args:
         url: server base URL (``http://127.0.0.1:8765``), ws URL, or a join link (its token is
-            used when ``token`` is None).
+            used when ``token`` is None). None only with ``player``.
         token: join token, or a callable returning a fresh one for each (re)connect.
+        player: mirror this replay player instead of a server (see :meth:`from_player`).
         client_id: exactly-once identity of this client's op stream (random by default).
         clock: time source for backoff and clock sync (injectable for tests).
         n: tessellation level of detail.
@@ -132,9 +142,10 @@ class SessionClient:
 
     def __init__(
         self,
-        url: str,
+        url: str | None = None,
         token: str | Callable[[], str] | None = None,
         *,
+        player: Player | None = None,
         client_id: str | None = None,
         clock: Clock | None = None,
         n: int = 8,
@@ -143,13 +154,23 @@ class SessionClient:
         backoff_cap: float = 10.0,
         rng: random.Random | None = None,
     ) -> None:
-        base, link_token = parse_link(url)
-        token = token if token is not None else link_token
-        if token is None:
-            raise ValueError("no token: pass token= or a join link with #token=")
-        self.base_url = base
-        self.ws_url = base.replace("http", "ws", 1) + "/ws"
-        self._token = token
+        self._player = player
+        self._attached = False
+        if player is not None:
+            if url is not None or token is not None:
+                raise ValueError("give a url (and token) or a player, not both")
+            self.base_url = self.ws_url = ""
+            self._token: str | Callable[[], str] = ""
+        else:
+            if url is None:
+                raise ValueError("url is required (or player=)")
+            base, link_token = parse_link(url)
+            token = token if token is not None else link_token
+            if token is None:
+                raise ValueError("no token: pass token= or a join link with #token=")
+            self.base_url = base
+            self.ws_url = base.replace("http", "ws", 1) + "/ws"
+            self._token = token
         self.client_id = client_id or "c-" + secrets.token_hex(8)
         self.clock = clock or MonotonicClock()
         self.n = n
@@ -204,6 +225,20 @@ class SessionClient:
             0,
         )
 
+    @classmethod
+    def from_player(cls, player: Player, *, n: int = 8) -> SessionClient:
+        """A client without a server whose mirror follows ``player`` (a
+        :class:`replay.player.Player`): :meth:`connect` attaches it, and from then on every op
+        the player applies arrives as an ``op`` event and every jump (seek, step back) as a
+        ``snapshot`` event. Models come from the recording; :meth:`server_now` is the recorded
+        time at the player's position; :meth:`send` raises OpRejected("forbidden")."""
+        return cls(player=player, n=n, reconnect=False)
+
+    @property
+    def player(self) -> Player | None:
+        """The replay player this client mirrors (None for a live session)."""
+        return self._player
+
     # -- events -----------------------------------------------------------------------------------
     def on(self, event: str, callback: Callable[..., Any]) -> None:
         """Register a callback (sync, called on the event loop):
@@ -214,6 +249,11 @@ class SessionClient:
         if event not in self._listeners:
             raise ValueError(f"event={event!r} is not one of {', '.join(EVENTS)}")
         self._listeners[event].append(callback)
+
+    def off(self, event: str, callback: Callable[..., Any]) -> None:
+        """Remove a callback registered with :meth:`on` (no error if it is not registered)."""
+        with contextlib.suppress(KeyError, ValueError):
+            self._listeners[event].remove(callback)
 
     def _emit(self, event: str, *args: Any) -> None:
         for callback in self._listeners[event]:
@@ -229,6 +269,9 @@ class SessionClient:
         Raises ClientRejected if the server refuses the token or the session, TimeoutError if
         not synced within ``timeout`` seconds (the client keeps trying in the background).
         """
+        if self._player is not None:
+            self._attach_player()
+            return
         if self._task is None:
             self._http = aiohttp.ClientSession()
             self._task = asyncio.create_task(self._run(), name=f"client:{self.client_id}")
@@ -237,6 +280,8 @@ class SessionClient:
     async def close(self) -> None:
         """Say bye and stop; unacked ops fail with OpRejected("closed")."""
         self._closing = True
+        if self._player is not None:
+            self._detach_player()
         ws = self._ws
         if ws is not None and not ws.closed:
             with contextlib.suppress(ConnectionError, RuntimeError, aiohttp.ClientError):
@@ -258,7 +303,36 @@ class SessionClient:
 
     @property
     def connected(self) -> bool:
+        if self._player is not None:
+            return self._attached
         return self._ws is not None and not self._ws.closed
+
+    def _attach_player(self) -> None:
+        player = self._player
+        assert player is not None
+        if self._attached:
+            return
+        self.session = player.recording.header.session
+        self.role = "viewer"
+        self.epoch = 0
+        self._attached = True
+        player.on("op", self._took_op)
+        player.on("seek", self._player_jumped)
+        self._replace_mirror(player.scene, player.seq)
+        self._emit("state", True)
+
+    def _detach_player(self) -> None:
+        player = self._player
+        if player is None or not self._attached:
+            return
+        player.off("op", self._took_op)
+        player.off("seek", self._player_jumped)
+        self._attached = False
+        self._synced.clear()
+        self._emit("state", False)
+
+    def _player_jumped(self, scene: Scene, seq: int) -> None:
+        self._replace_mirror(scene, seq)
 
     def _fail_pending(self, exc: Exception) -> None:
         for _, future in self._pending.values():
@@ -360,14 +434,9 @@ class SessionClient:
             self.clock_offset = frame["server_time"] - self.clock.now()
             self._check_synced()
         elif kind == "snapshot":
-            self.scene = scene_from_wire(frame["scene"])
-            self.seq = frame["seq"]
             self.epoch = frame["epoch"]
             self._awaiting_snapshot = False
-            self._stats["snapshots"] += 1
-            self._node_tess.clear()
-            self._emit("snapshot", self.scene)
-            self._check_synced()
+            self._replace_mirror(scene_from_wire(frame["scene"]), frame["seq"])
         elif kind == "ops":
             self._apply_ops(frame["ops"])
         elif kind == "ack":
@@ -417,14 +486,27 @@ class SessionClient:
                 self._stats["gaps"] += 1
                 self._request_resync()
                 return
-            self.scene = apply(self.scene, record)
-            self.seq = seq
-            self._stats["ops_applied"] += 1
-            if record["type"].startswith("lattice.") or record["type"] == "node.remove":
-                self._node_tess.pop(record["node"], None)
-            self._emit("op", record, self.scene)
+            self._took_op(record, apply(self.scene, record))
         self._check_synced()
+
+    def _took_op(self, record: dict, scene: Scene) -> None:
+        """The mirror moved to ``scene``, the scene after ``record``."""
+        self.scene = scene
+        self.seq = record["seq"]
+        self._stats["ops_applied"] += 1
+        if record["type"].startswith("lattice.") or record["type"] == "node.remove":
+            self._node_tess.pop(record["node"], None)
+        self._emit("op", record, scene)
         self._changed.set()
+
+    def _replace_mirror(self, scene: Scene, seq: int) -> None:
+        """The mirror is replaced by ``scene`` at ``seq`` (a snapshot, or a replay's jump)."""
+        self.scene = scene
+        self.seq = seq
+        self._stats["snapshots"] += 1
+        self._node_tess.clear()
+        self._emit("snapshot", scene)
+        self._check_synced()
 
     def _request_resync(self) -> None:
         ws = self._ws
@@ -445,6 +527,8 @@ class SessionClient:
         MAX_IN_FLIGHT ops are unacked.
         """
         op = _plain(validate(op, stamped=False))
+        if self._player is not None:
+            raise OpRejected("forbidden", "this client replays a recording; it cannot send ops")
         if len(self._pending) >= MAX_IN_FLIGHT:
             raise WouldBlock(f"{MAX_IN_FLIGHT} ops are waiting for their ack")
         if self.error is not None:
@@ -533,7 +617,10 @@ class SessionClient:
     # -- clock ------------------------------------------------------------------------------------
     async def sync_clock(self, samples: int = 8, *, timeout: float = 2.0) -> float:
         """Estimate server time - local time from ``samples`` pings, keeping the lowest round
-        trip (its error is at most half that round trip). Returns and stores the offset."""
+        trip (its error is at most half that round trip). Returns and stores the offset.
+        A replay client has no server clock to sync: it returns 0."""
+        if self._player is not None:
+            return 0.0
         best: tuple[float, float] | None = None
         for _ in range(samples):
             ws = self._ws
@@ -553,7 +640,10 @@ class SessionClient:
         return self.clock_offset
 
     def server_now(self) -> float:
-        """Estimated current server time."""
+        """Estimated current server time (a replay client: the recorded session's time at the
+        player's position)."""
+        if self._player is not None:
+            return self._player.recorded_time()
         return self.clock.now() + self.clock_offset
 
     # -- state ------------------------------------------------------------------------------------
@@ -561,7 +651,10 @@ class SessionClient:
         return scene_hash(self.scene)
 
     async def server_state(self) -> dict:
-        """GET /api/sessions/{session}: the server's committed seq and scene hash."""
+        """GET /api/sessions/{session}: the server's committed seq and scene hash (a replay
+        client: the player's seq and scene hash)."""
+        if self._player is not None:
+            return {"session": self.session, "seq": self.seq, "hash": self.scene_hash()}
         return await self._get_json(f"/api/sessions/{self.session}")
 
     async def _get_json(self, path: str) -> dict:
@@ -570,6 +663,16 @@ class SessionClient:
         async with self._http.get(self.base_url + path, headers=headers) as resp:
             resp.raise_for_status()
             return await resp.json()
+
+    async def download(self, path: str) -> bytes:
+        """GET ``path`` (e.g. ``/api/replays/{sha256}``) from the server with this client's
+        token; raises aiohttp.ClientResponseError for an error status."""
+        if self._http is None:
+            raise ConnectionError("this client has no server connection")
+        headers = {"Authorization": f"Bearer {self._current_token()}"}
+        async with self._http.get(self.base_url + path, headers=headers) as resp:
+            resp.raise_for_status()
+            return await resp.read()
 
     def statistics(self) -> ClientStatistics:
         s = self._stats
@@ -599,7 +702,8 @@ class SessionClient:
 
     # -- models and tessellation ------------------------------------------------------------------
     async def model(self, sha256: str):
-        """The LatticeMesh of a model, downloaded once per sha256 (HTTP, token-authenticated)."""
+        """The LatticeMesh of a model, downloaded once per sha256 (HTTP, token-authenticated;
+        a replay client takes it from the recording)."""
         mesh = self._models.get(sha256)
         if mesh is not None:
             return mesh
@@ -609,13 +713,12 @@ class SessionClient:
             if mesh is None:
                 from lattice_core.codec import decode
 
-                assert self._http is not None
-                headers = {"Authorization": f"Bearer {self._current_token()}"}
-                async with self._http.get(
-                    f"{self.base_url}/api/models/{sha256}", headers=headers
-                ) as resp:
-                    resp.raise_for_status()
-                    data = await resp.read()
+                if self._player is not None:
+                    data = self._player.recording.models.get(sha256)
+                    if data is None:
+                        raise KeyError(f"model {sha256} is not embedded in the recording")
+                else:
+                    data = await self.download(f"/api/models/{sha256}")
                 self._stats["models_downloaded"] += 1
                 mesh = self._models[sha256] = await asyncio.to_thread(decode, data)
         return mesh

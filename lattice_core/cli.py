@@ -36,6 +36,10 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("serve", "run the session server", "session.cli:add_serve"),
     ("token", "print a join link for a session", "session.cli:add_token"),
     ("view", "show a live session in a pyvista window", "clients.viewer:add_view"),
+    ("record", "export a session to a .lrec recording", "replay.cli:add_record"),
+    ("replay", "describe a .lrec recording or serve it live", "replay.cli:add_replay"),
+    ("obfuscate", "replace a recording's texts, keep its structure", "replay.cli:add_obfuscate"),
+    ("bots", "run scripted bot clients against a server (load test)", "clients.bots.cli:add_bots"),
 ]
 
 

@@ -10,7 +10,10 @@ Routes (docs/protocol.md has the details):
     GET  /api/sessions                list sessions (admin token)
     GET  /api/sessions/{id}           head, epoch, scene hash, who is online
     POST /api/sessions/{id}/tokens    mint a join token (host of the session, or admin)
+    POST /api/replays                 open a replay session of a .lrec recording (replay/live.py)
+    GET  /api/replays/{sha256}        the recording's bytes; immutable, ETag, cacheable
     GET  /api/health
+    GET  /api/stats                   pid, CPU time, room and connection statistics (admin token)
 
 Application resources are set up in a ``cleanup_ctx`` generator; on shutdown every room commits
 what is queued and writes a snapshot, then sockets are closed with GOING_AWAY, then the store
@@ -22,9 +25,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import secrets
+import time
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +38,14 @@ from aiohttp import WSMsgType, web
 from session.auth import AuthError, Claims, TokenSigner, load_secret
 from session.clock import Clock, MonotonicClock
 from session.connection import Connection
-from session.models import DENSE_FORMATS, ConvertUnavailable, ModelError, ModelStore, convert_dense
+from session.models import (
+    DENSE_FORMATS,
+    ConvertUnavailable,
+    ModelError,
+    ModelStore,
+    convert_dense,
+    is_sha256,
+)
 from session.ops import ROLES, OpRejected, read_float, read_id, read_int
 from session.protocol import (
     CLOSE_FORBIDDEN,
@@ -611,9 +623,11 @@ async def _get_session(request: web.Request) -> web.Response:
     except SessionNotFound as exc:
         return _json_error(404, "no_session", str(exc))
     scene = room.committed_scene
+    info = await server.store.get_session(session)
     return web.json_response(
         {
             "session": session,
+            "meta": {} if info is None else dict(info.meta),
             "epoch": room.epoch,
             "seq": room.committed,
             "hash": scene_hash(scene),
@@ -658,9 +672,85 @@ async def _post_token(request: web.Request) -> web.Response:
     return web.json_response({"token": token, "link": server.link(token)}, status=201)
 
 
+async def _post_replay(request: web.Request) -> web.Response:
+    server = request.app[SERVER_KEY]
+    try:
+        claims = _claims(request)
+    except AuthError as exc:
+        return _auth_error(exc)
+    if not claims.is_admin:
+        return _json_error(403, "forbidden", "opening a replay session needs an admin token")
+    from replay.format import RecordingError
+    from replay.live import open_replay
+
+    data = await _read_body(request, server.config.max_upload)
+    try:
+        info = await open_replay(
+            server,
+            data,
+            session=request.query.get("session"),
+            name=request.query.get("name"),
+            autoplay=request.query.get("autoplay") in ("1", "true"),
+        )
+    except RecordingError as exc:
+        return _json_error(400, "bad_recording", str(exc))
+    except ModelError as exc:
+        return _json_error(400, "bad_model", str(exc))
+    except OpRejected as exc:
+        return _json_error(400, exc.code, exc.message)
+    except SessionExists as exc:
+        return _json_error(409, "exists", str(exc))
+    return web.json_response(info.to_json(), status=201)
+
+
+async def _get_replay(request: web.Request) -> web.StreamResponse:
+    server = request.app[SERVER_KEY]
+    try:
+        _claims(request)
+    except AuthError as exc:
+        return _auth_error(exc)
+    from replay.live import replay_path
+
+    sha = request.match_info["sha"]
+    path = replay_path(server.data_dir, sha) if is_sha256(sha) else None
+    if path is None or not path.is_file():
+        return _json_error(404, "not_found", f"recording {sha} is not stored here")
+    etag = f'"{sha}"'
+    headers = {"ETag": etag, "Cache-Control": _IMMUTABLE}
+    if etag in request.headers.get("If-None-Match", ""):
+        return web.Response(status=304, headers=headers)
+    data = await asyncio.to_thread(path.read_bytes)
+    return web.Response(body=data, content_type="application/octet-stream", headers=headers)
+
+
 async def _health(request: web.Request) -> web.Response:
     stats = request.app[SERVER_KEY].statistics()
     return web.json_response({"ok": True, "rooms": stats.rooms, "connections": stats.connections})
+
+
+async def _stats(request: web.Request) -> web.Response:
+    """Statistics for load tools: the pid (to read the process's CPU from /proc on the same
+    host), this process's CPU seconds, and every room's and connection's statistics()."""
+    server = request.app[SERVER_KEY]
+    try:
+        claims = _claims(request)
+    except AuthError as exc:
+        return _auth_error(exc)
+    if not claims.is_admin:
+        return _json_error(403, "forbidden", "server statistics need an admin token")
+    return web.json_response(
+        {
+            "pid": os.getpid(),
+            "cpu_s": time.process_time(),
+            "limits": asdict(server.config.limits),
+            "server": asdict(server.statistics()),
+            "rooms": [asdict(room.statistics()) for room in server.rooms.values()],
+            "connections": [
+                {"client": conn.client_id, **asdict(conn.statistics())}
+                for conn in list(server.connections)
+            ],
+        }
+    )
 
 
 def create_app(config: ServerConfig) -> web.Application:
@@ -691,7 +781,10 @@ def create_app(config: ServerConfig) -> web.Application:
     app.router.add_get("/api/sessions", _list_sessions)
     app.router.add_get("/api/sessions/{session}", _get_session)
     app.router.add_post("/api/sessions/{session}/tokens", _post_token)
+    app.router.add_post("/api/replays", _post_replay)
+    app.router.add_get("/api/replays/{sha}", _get_replay)
     app.router.add_get("/api/health", _health)
+    app.router.add_get("/api/stats", _stats)
     add_web_routes(app)  # the browser client at / and /join, and the CSP (session/web.py)
     return app
 
