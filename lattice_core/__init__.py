@@ -1,6 +1,7 @@
 """Lattice core: coarse polygon meshes with rounding weights, rounded into smooth surfaces."""
 
 from lattice_core.codec import CodecError, save
+from lattice_core.convert import ConversionResult, convert, convert_with_report
 from lattice_core.fit import PreparedFit, fit_samples, prepare_fit
 from lattice_core.inverse import InverseRounding, inverse_round
 from lattice_core.io import load, read_mesh, write_triangles
@@ -10,6 +11,7 @@ from lattice_core.topology import LatticeMeshError, Topology, build_topology
 
 __all__ = [
     "CodecError",
+    "ConversionResult",
     "InverseRounding",
     "LatticeMesh",
     "LatticeMeshError",
@@ -19,6 +21,8 @@ __all__ = [
     "Topology",
     "TriangleMesh",
     "build_topology",
+    "convert",
+    "convert_with_report",
     "fit_samples",
     "inverse_round",
     "load",

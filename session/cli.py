@@ -24,6 +24,13 @@ def add_serve(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="create a demo session with the built-in model; print its links",
     )
+    parser.add_argument(
+        "--demo-anatomy",
+        choices=("phantom", "generated"),
+        default="phantom",
+        help="demo models: reconstructed from the head phantom (default; slow on the first "
+        "start only) or one generated mandible (instant)",
+    )
     parser.add_argument("--public-url", help="base URL for join links (default http://HOST:PORT)")
     parser.add_argument("--rate-limit", type=float, help="frames/s per connection (default 120)")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
@@ -54,7 +61,7 @@ async def _serve(args: argparse.Namespace) -> int:
     if args.demo:
         from session.demo import setup_demo
 
-        session = await setup_demo(running.server)
+        session = await setup_demo(running.server, anatomy=args.demo_anatomy)
         signer = running.server.signer
         print(
             f"presenter: {running.server.link(signer.mint(session, 'presenter', name='Presenter'))}"

@@ -1,0 +1,712 @@
+"""Dense triangle mesh -> Lattice mesh (issue 3, design note sections 3-4).
+
+Pipeline of :func:`convert_with_report`:
+
+1. :func:`lattice_core.clean.clean_mesh`: merge seams, drop degenerate/duplicate faces, make the
+   mesh manifold and consistently oriented, report holes and components.
+2. :func:`lattice_core.simplify.simplify`: QEM with rounded positions, run once down to the
+   smallest face count the search may need; any face count above it is a replay.
+3. :func:`lattice_core.features.merge_quads` (optional) and sharp-feature creases
+   (:func:`lattice_core.features.crease_weights`, optional).
+4. Global inverse rounding (:func:`lattice_core.inverse.inverse_round`): lattice vertices whose
+   rounded points are the QEM points.
+5. Iterated closest-point fitting (:func:`fit_to_dense`), both directions, point-to-plane plus a
+   little point-to-point, with a decaying umbrella regulariser.
+6. Quantisation by the codec with the fewest position bits that keep the surface within a
+   small share of the error budget; the returned mesh is the decoded one, so the report
+   describes exactly what the ``.lat`` file holds.
+
+With a ``tolerance`` (wanted symmetric RMS distance relative to the input's bounding-box
+diagonal) the face count is searched: start coarse, predict the next count from the measured
+error (RMS falls about as 1/F on dense references), and stop at the first count that meets it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from lattice_core.clean import CleanReport, clean_mesh
+from lattice_core.distance import (
+    ClosestPointQuery,
+    SurfaceDistance,
+    check_triangles,
+    sample_surface,
+    surface_distance,
+)
+from lattice_core.features import SharpEdges, crease_weights, merge_quads, sharp_edges
+from lattice_core.mesh import LatticeMesh
+from lattice_core.simplify import QemHistory, simplify
+from lattice_core.topology import LatticeMeshError
+
+ProgressFn = Callable[[str, float], None]
+
+REPORT_TESSELLATION = 8
+FIT_TESSELLATION = 3
+DEFAULT_TOLERANCE = 1e-3
+MIN_FACES = 24
+DENSE_FIT_SAMPLES = 20_000
+SEARCH_SAMPLES = 30_000
+MIN_QUANTISATION_RMS = 2e-5  # relative to the diagonal
+QUANTISATION_SHARE = 0.35  # of the wanted RMS given to quantisation (RMS displacement)
+MAX_TRIES = 6
+SEARCH_CAP = 10_000  # largest lattice triangle count the tolerance search tries
+# Second pass: quadrics of dense vertices scaled by 1 + (error / rms)^4 (see :func:`_refine`);
+# on the mandible, calcaneus and vertebra (F = 400) it cut Hausdorff by 6-35 % at equal RMS.
+IMPORTANCE_POWER = 4.0
+# Correspondences are re-weighted by 1 + EMPHASIS (d / rms)^2 every iteration: a mild push
+# toward the worst points (ridges and process tips), which cut the Hausdorff distance by 20-35 %
+# at equal RMS on the mandible, vertebra and calcaneus (F = 400).
+EMPHASIS = 0.25
+# RMS relative to the diagonal times the face count, typical of the dense references
+# (fit-feasibility.md); only seeds the search.
+RMS_TIMES_FACES = 0.35
+
+
+@dataclass(frozen=True)
+class ConversionReport:
+    """Figures of one conversion (distances between the n = 8 tessellation and the input).
+
+    ``rms``/``hausdorff`` are in input units, ``rel_*`` relative to the input's bounding-box
+    diagonal. ``tries`` lists (triangle faces before quad merging, relative RMS) of the face
+    counts the tolerance search fitted. ``bytes`` is the encoded ``.lat`` size.
+    """
+
+    lattice_vertices: int
+    lattice_faces: int
+    face_sizes: dict[int, int]
+    creases: int
+    bytes: int
+    position_bits: int
+    rms: float
+    hausdorff: float
+    rel_rms: float
+    rel_hausdorff: float
+    mean: float
+    diagonal: float
+    seconds: float
+    tolerance: float | None
+    reached: bool
+    tries: tuple[tuple[int, float], ...]
+    clean: CleanReport = field(repr=False)
+
+    def as_dict(self) -> dict:
+        out = asdict(self)
+        out["face_sizes"] = {str(k): v for k, v in self.face_sizes.items()}
+        out["tries"] = [list(t) for t in self.tries]
+        out["clean"] = self.clean.as_dict()
+        return out
+
+    def summary(self) -> str:
+        sizes = ", ".join(f"{k}-gons {v}" for k, v in sorted(self.face_sizes.items()))
+        return (
+            f"lattice {self.lattice_vertices} vertices, {self.lattice_faces} faces ({sizes}), "
+            f"{self.creases} crease edges\n"
+            f"{self.bytes} bytes ({self.position_bits}-bit positions)\n"
+            f"RMS {self.rel_rms * 100:.4f} % of diagonal ({self.rms:.4g}), "
+            f"Hausdorff {self.rel_hausdorff * 100:.4f} % ({self.hausdorff:.4g}), "
+            f"diagonal {self.diagonal:.4g}\n"
+            f"{self.seconds:.1f} s"
+        )
+
+
+@dataclass(frozen=True)
+class ConversionResult:
+    """The converted (decoded) Lattice mesh, its ``.lat`` bytes and the report."""
+
+    mesh: LatticeMesh
+    data: bytes
+    report: ConversionReport
+
+
+@dataclass(frozen=True)
+class DenseTarget:
+    """The dense mesh prepared for fitting: locator, face normals, and fixed area samples."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_normals: np.ndarray
+    query: ClosestPointQuery
+    samples: np.ndarray
+    sample_normals: np.ndarray
+    diagonal: float
+
+    @classmethod
+    def build(cls, vertices, faces, *, n_samples: int = DENSE_FIT_SAMPLES, seed: int = 0):
+        v, f = check_triangles(vertices, faces, "dense mesh")
+        tri = v[f]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1), 1e-300)[:, None]
+        pts, tri_id, _ = sample_surface(v, f, n_samples, seed)
+        return cls(
+            vertices=v,
+            faces=f,
+            face_normals=fn,
+            query=ClosestPointQuery(v, f),
+            samples=pts,
+            sample_normals=fn[tri_id],
+            diagonal=float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))),
+        )
+
+
+def fit_to_dense(
+    mesh: LatticeMesh,
+    dense: DenseTarget,
+    *,
+    iterations: int = 8,
+    n: int = FIT_TESSELLATION,
+    point_weight: float = 0.01,
+    lam: float = 1e-5,
+    progress: ProgressFn | None = None,
+) -> tuple[LatticeMesh, float]:
+    """Fit the lattice vertices so that the rounded surface hugs the dense mesh.
+
+    Each iteration tessellates at ``n`` (T_n, fixed rows), pairs tessellation vertices with
+    their closest dense points and dense samples with their closest tessellation points (rows
+    interpolated barycentrically), and solves point-to-plane least squares plus
+    ``point_weight`` x point-to-point, each direction normalised by its sample count, plus
+    ``lam`` x ||L X||^2 (umbrella Laplacian, relative to the data term, halving per iteration).
+
+    Returns:
+        The fitted mesh and the RMS of the last correspondences (relative to the diagonal), an
+        estimate of the symmetric distance.
+    """
+    from lattice_core.fit import umbrella_laplacian
+    from lattice_core.surface import round_mesh
+
+    surface = round_mesh(mesh)
+    T = surface.tessellation_matrix(n).tocsr()
+    tess_faces = surface.plan(n).faces
+    L = umbrella_laplacian(mesh)
+    LtL = (L.T @ L).tocsr()
+    X = np.array(mesh.vertices)
+    fitted = mesh
+    estimate = math.inf
+    for it in range(iterations):
+        S = T @ X
+        # Surface -> dense.
+        target_a, tri_a, dist_a = dense.query(S)
+        normal_a = dense.face_normals[tri_a]
+        # Dense -> surface: closest tessellation point, its row interpolated barycentrically.
+        tq = ClosestPointQuery(S, tess_faces)
+        foot, tri_b, dist_b = tq(dense.samples)
+        corners = tess_faces[tri_b]
+        bary = _barycentric(foot, S[corners])
+        B = sp.csr_matrix(
+            (bary.ravel(), (np.repeat(np.arange(len(foot)), 3), corners.ravel())),
+            shape=(len(foot), len(S)),
+        )
+        rows = sp.vstack([T, B @ T]).tocsr()
+        targets = np.vstack([target_a, dense.samples])
+        normals = np.vstack([normal_a, dense.sample_normals])
+        dist = np.r_[dist_a, dist_b]
+        rms = np.sqrt(np.mean(dist**2))
+        emphasis = 1.0 + EMPHASIS * (dist / max(rms, 1e-300)) ** 2
+        weights = np.r_[np.full(len(S), 0.5 / len(S)), np.full(len(foot), 0.5 / len(foot))]
+        weights = weights * emphasis
+        estimate = float(
+            np.sqrt(0.5 * np.mean(dist_a**2) + 0.5 * np.mean(dist_b**2)) / dense.diagonal
+        )
+        X = _solve_point_to_plane(
+            rows, targets, normals, weights, LtL, point_weight, lam * 0.5**it, X
+        )
+        if progress:
+            progress("fit", (it + 1) / iterations)
+        try:
+            fitted = mesh.with_vertices(X)
+        except LatticeMeshError:
+            # A control face came out exactly flat (symmetric planar regions with creases):
+            # the surface would be fine, but a LatticeMesh cannot hold it; keep the last one.
+            break
+    return fitted, estimate
+
+
+def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(n, 3) barycentric coordinates of points p (n, 3) in triangles tri (n, 3, 3), clamped."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    v0, v1, v2 = b - a, c - a, p - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    safe = np.where(np.abs(den) > 0, den, 1.0)
+    v = np.where(np.abs(den) > 0, (d11 * d20 - d01 * d21) / safe, 1 / 3)
+    w = np.where(np.abs(den) > 0, (d00 * d21 - d01 * d20) / safe, 1 / 3)
+    out = np.clip(np.stack([1 - v - w, v, w], axis=1), 0.0, 1.0)
+    return out / out.sum(axis=1, keepdims=True)
+
+
+def _solve_point_to_plane(rows, targets, normals, weights, LtL, mu, lam, X0):
+    """argmin sum w ((a X - d).n)^2 + mu sum w |a X - d|^2 + lam' ||L X||^2 (3V unknowns)."""
+    V = rows.shape[1]
+    blocks = [[None] * 3 for _ in range(3)]
+    AtWA = (rows.T @ sp.diags(weights) @ rows).tocsr()
+    scale = AtWA.diagonal().mean()
+    reg = lam * scale * LtL + mu * AtWA
+    nd = np.einsum("ij,ij->i", normals, targets)
+    rhs = []
+    for i in range(3):
+        for j in range(i, 3):
+            block = (rows.T @ sp.diags(weights * normals[:, i] * normals[:, j]) @ rows).tocsr()
+            if i == j:
+                block = block + reg
+            blocks[i][j] = block
+            if i != j:
+                blocks[j][i] = block.T
+        rhs.append(
+            rows.T @ (weights * normals[:, i] * nd) + mu * (rows.T @ (weights * targets[:, i]))
+        )
+    system = sp.bmat(blocks, format="csc")
+    b = np.concatenate(rhs)
+    try:
+        x = spla.splu(system).solve(b)
+    except RuntimeError as exc:
+        raise LatticeMeshError(f"fit system is singular ({V} lattice vertices): {exc}") from exc
+    X = np.stack([x[:V], x[V : 2 * V], x[2 * V :]], axis=1)
+    return X if np.isfinite(X).all() else X0
+
+
+# -- one face count ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    tri_faces: int
+    mesh: LatticeMesh
+    data: bytes
+    bits: int
+    distance: SurfaceDistance
+
+
+def _lattice_at(
+    history: QemHistory,
+    n_faces: int,
+    dense: DenseTarget,
+    sharp: SharpEdges | None,
+    *,
+    quads: bool,
+    iterations: int,
+    progress: ProgressFn | None,
+) -> LatticeMesh:
+    from lattice_core.inverse import inverse_round
+
+    qem = history.mesh_at(n_faces)
+    points = np.asarray(qem.points)
+    creases = np.zeros((0, 2), dtype=np.int64)
+    if sharp is not None:
+        tri = LatticeMesh(points, qem.faces)
+        creases = tri.edges[crease_weights(points, tri.topology, sharp) == 0]
+    # Quad merging keeps crease edges, so the crease pairs stay edges of the lattice.
+    faces = merge_quads(points, qem.faces, keep_edges=creases) if quads else qem.faces
+    lattice = LatticeMesh(
+        points, faces, edge_weights={(int(a), int(b)): 0.0 for a, b in creases.tolist()}
+    )
+    try:
+        start = inverse_round(lattice, points).mesh
+    except LatticeMeshError:
+        start = lattice  # inverse rounding made a control face exactly flat; the fit moves on
+    fitted, _ = fit_to_dense(start, dense, iterations=iterations, progress=progress)
+    return fitted
+
+
+def _quantisation_budget(tolerance: float | None, fit_rms: float) -> float:
+    """RMS surface displacement (relative) that quantisation may add to a fit of ``fit_rms``.
+
+    With a tolerance the budget is what is left of it in quadrature (quantisation noise is
+    uncorrelated with the fit error), at least QUANTISATION_SHARE of it; without one,
+    QUANTISATION_SHARE of the fit's own RMS. Floored at MIN_QUANTISATION_RMS so that an almost
+    exact fit (a creased box) does not ask for 24 bits.
+    """
+    if tolerance is None:
+        share = QUANTISATION_SHARE * fit_rms
+    else:
+        left = (0.97 * tolerance) ** 2 - fit_rms**2
+        share = max(math.sqrt(max(left, 0.0)), QUANTISATION_SHARE * tolerance)
+    return max(share, MIN_QUANTISATION_RMS)
+
+
+def _encode(
+    mesh: LatticeMesh, budget: float, dense: DenseTarget, metadata
+) -> tuple[bytes, int, LatticeMesh]:
+    """Fewest position bits whose quantisation moves the surface by <= ``budget`` x diagonal (RMS).
+
+    The mesh is put in the codec's canonical order first (no permutation is stored), so the
+    decoded mesh has the same numbering and the surface displacement is measured vertex by
+    vertex on the tessellation (an upper bound of the change in distance to the data).
+    """
+    from lattice_core import codec
+    from lattice_core.surface import round_mesh
+
+    canonical = codec.canonical_order(mesh)
+    T = round_mesh(canonical).tessellation_matrix(FIT_TESSELLATION)
+    budget = budget * dense.diagonal
+    reference = T @ canonical.vertices
+    for bits in range(8, 25):
+        data = codec.encode(canonical, position_bits=bits, metadata=metadata)
+        try:
+            decoded = codec.decode(data)
+        except codec.CodecError:
+            # The grid snapped a thin control face flat and the decoder rejects it: more bits.
+            continue
+        moved = np.sqrt(np.mean(np.sum((T @ decoded.vertices - reference) ** 2, axis=1)))
+        if moved <= budget:
+            break
+    return data, bits, decoded
+
+
+def _measure(mesh: LatticeMesh, dense: DenseTarget, n: int, n_samples: int, seed: int):
+    from lattice_core.surface import round_mesh
+
+    tess = round_mesh(mesh).tessellate(n)
+    return surface_distance(
+        tess.vertices,
+        tess.faces,
+        dense.vertices,
+        dense.faces,
+        n_samples=n_samples,
+        seed=seed,
+        reference_query=dense.query,
+    )
+
+
+# -- the public entry points ---------------------------------------------------------------------
+
+
+def convert(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tolerance: float | None = None,
+    max_faces: int | None = None,
+    *,
+    features: bool = True,
+    quads: bool = True,
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+) -> LatticeMesh:
+    """Convert a dense triangle mesh into a Lattice mesh; see :func:`convert_with_report`."""
+    return convert_with_report(
+        vertices,
+        faces,
+        tolerance,
+        max_faces,
+        features=features,
+        quads=quads,
+        progress=progress,
+        seed=seed,
+    ).mesh
+
+
+def convert_with_report(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tolerance: float | None = None,
+    max_faces: int | None = None,
+    *,
+    features: bool = True,
+    quads: bool = True,
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    iterations: int = 8,
+    n_samples: int = 60_000,
+    keep: Literal["all", "largest"] = "all",
+    metadata: dict | None = None,
+) -> ConversionResult:
+    """Convert a dense triangle mesh into a Lattice mesh and measure the result.
+
+    Args:
+        vertices: (V, 3) dense positions (any units; the report uses them).
+        faces: (F, 3) triangles (a soup is fine: cleaning merges and repairs).
+        tolerance: wanted symmetric RMS distance relative to the bounding-box diagonal
+            (e.g. 1e-3 = 0.1 %). The face count grows until the measured RMS meets it.
+        max_faces: upper bound on the lattice's triangle count before quad merging. Alone (no
+            tolerance) it is the count used; with a tolerance it caps the search.
+            With neither, ``tolerance`` defaults to 0.1 %.
+        features: turn dense sharp edges (dihedral > 50 deg) into creases (edge weight 0).
+        quads: merge flat, near-rectangular triangle pairs into quads.
+        progress: ``progress(stage, fraction)`` callback for long runs.
+        seed: seed of every sampler (results are deterministic for a given seed).
+        iterations: fitting iterations per face count.
+        n_samples: samples per side of the final METRO measurement.
+        keep: ``"all"`` components or the ``"largest"`` (see :func:`clean_mesh`).
+        metadata: extra entries for the ``.lat`` metadata map.
+
+    Returns:
+        A :class:`ConversionResult`: the decoded mesh (what a ``.lat`` reader gets), its bytes and
+        the :class:`ConversionReport`.
+
+    Raises:
+        LatticeMeshError for empty or non-finite input, bad indices, a non-orientable mesh, a
+        tolerance outside (0, 1), or ``max_faces`` < 24.
+    """
+    t0 = time.perf_counter()
+    if tolerance is not None and not 0 < tolerance < 1:
+        raise LatticeMeshError(f"tolerance must be in (0, 1) (relative RMS), got {tolerance}")
+    if max_faces is not None and max_faces < MIN_FACES:
+        raise LatticeMeshError(f"max_faces must be >= {MIN_FACES}, got {max_faces}")
+    if tolerance is None and max_faces is None:
+        tolerance = DEFAULT_TOLERANCE
+    report = progress or (lambda stage, fraction: None)
+
+    report("clean", 0.0)
+    cleaned = clean_mesh(vertices, faces, keep=keep)
+    v, f = np.asarray(cleaned.vertices), np.asarray(cleaned.faces)
+    if len(f) < 4:
+        raise LatticeMeshError(f"input mesh has only {len(f)} usable faces; need at least 4")
+    report("clean", 1.0)
+    dense = DenseTarget.build(v, f, seed=seed)
+    sharp = sharp_edges(v, f) if features else None
+    cap = min(max_faces or len(f), max(MIN_FACES, min(len(f) // 2, SEARCH_CAP)), len(f))
+    if tolerance is None:
+        start = min(int(max_faces or 0), len(f))
+        cap = start
+    else:
+        guess = RMS_TIMES_FACES / tolerance
+        start = int(np.clip(guess / 2, MIN_FACES, cap))
+    history = simplify(
+        v, f, min(start, len(f)), intermediate_faces=max(6 * start, 2000), progress=progress
+    )
+
+    def attempt(hist: QemHistory, n: int) -> _Candidate:
+        report(f"faces {n}", 0.0)
+        fitted = _lattice_at(
+            hist, n, dense, sharp, quads=quads, iterations=iterations, progress=progress
+        )
+        budget = _quantisation_budget(tolerance, _fit_rms(fitted, dense, seed))
+        data, bits, decoded = _encode(fitted, budget, dense, metadata)
+        dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
+        tries.append((n, dist.rel_rms))
+        return _Candidate(n, decoded, data, bits, dist)
+
+    tries: list[tuple[int, float]] = []
+    best: _Candidate | None = None
+    if tolerance is None:
+        best = attempt(history, start)
+    else:
+        closest: _Candidate | None = None
+        failed, n, bisected = 0, start, False
+        for _ in range(MAX_TRIES):
+            if n > history.max_faces:
+                history = simplify(v, f, start, intermediate_faces=6 * n, progress=progress)
+            cand = attempt(history, n)
+            if cand.distance.rel_rms <= tolerance:
+                if best is None or len(cand.data) < len(best.data):
+                    best = cand
+                # One bisection toward the last failing count when the jump was large.
+                if failed and not bisected and n > 1.3 * failed:
+                    n, bisected = int(math.sqrt(failed * n)), True
+                    continue
+                break
+            if closest is None or cand.distance.rel_rms < closest.distance.rel_rms:
+                closest = cand
+            failed = max(failed, n)
+            if best is not None or n >= cap:
+                break
+            ratio = cand.distance.rel_rms / tolerance
+            n = min(cap, int(n * min(max(1.1 * ratio**1.1, 1.25), 3.0)))
+        best = best or closest
+    assert best is not None
+    refined = _refine(
+        best, history, v, f, dense, sharp, quads, iterations, metadata, seed, tolerance
+    )
+    if (
+        refined.distance.rel_hausdorff < best.distance.rel_hausdorff
+        and refined.distance.rel_rms
+        <= (tolerance if tolerance is not None else 1.05 * best.distance.rel_rms)
+    ):
+        best = refined
+    report("measure", 0.0)
+    final = _measure(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
+    report("measure", 1.0)
+    mesh = best.mesh
+    sizes = np.bincount(mesh.topology.face_sizes)
+    rep = ConversionReport(
+        lattice_vertices=mesh.n_vertices,
+        lattice_faces=mesh.n_faces,
+        face_sizes={int(k): int(c) for k, c in enumerate(sizes) if c},
+        creases=int((mesh.edge_weights == 0).sum()),
+        bytes=len(best.data),
+        position_bits=best.bits,
+        rms=final.rms,
+        hausdorff=final.hausdorff,
+        rel_rms=final.rel_rms,
+        rel_hausdorff=final.rel_hausdorff,
+        mean=final.mean,
+        diagonal=final.diagonal,
+        seconds=time.perf_counter() - t0,
+        tolerance=tolerance,
+        reached=tolerance is None or final.rel_rms <= tolerance,
+        tries=tuple(tries),
+        clean=cleaned.report,
+    )
+    return ConversionResult(mesh, best.data, rep)
+
+
+def _refine(
+    best, history, v, f, dense, sharp, quads, iterations, metadata, seed, tolerance
+) -> _Candidate:
+    """Error-driven second pass: re-run the collapses with quadrics scaled up where the first
+    lattice left large errors, so that ridges and process tips keep more vertices."""
+    from lattice_core.surface import round_mesh
+
+    tess = round_mesh(best.mesh).tessellate(FIT_TESSELLATION + 1)
+    error = ClosestPointQuery(tess.vertices, tess.faces)(v)[2]
+    rms = max(float(np.sqrt(np.mean(error**2))), 1e-300)
+    importance = 1.0 + (error / rms) ** IMPORTANCE_POWER
+    again = simplify(
+        history.vertices, history.faces, best.tri_faces, quadric_mesh=(v, f), importance=importance
+    )
+    fitted = _lattice_at(
+        again, best.tri_faces, dense, sharp, quads=quads, iterations=iterations, progress=None
+    )
+    budget = _quantisation_budget(tolerance, _fit_rms(fitted, dense, seed))
+    data, bits, decoded = _encode(fitted, budget, dense, metadata)
+    dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
+    return _Candidate(best.tri_faces, decoded, data, bits, dist)
+
+
+def _fit_rms(mesh: LatticeMesh, dense: DenseTarget, seed: int) -> float:
+    return _measure(mesh, dense, FIT_TESSELLATION + 1, 10_000, seed).rel_rms
+
+
+# -- reading dense meshes ------------------------------------------------------------------------
+
+DENSE_EXTENSIONS = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtp", ".vtu")
+
+
+def read_dense(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a dense mesh file as raw (vertices, triangles) arrays, nothing merged or repaired.
+
+    STL/OBJ/PLY/OFF are read with trimesh (polygons triangulated), VTK formats with pyvista.
+
+    Raises:
+        LatticeMeshError naming the file for an unknown extension, an unreadable or garbled file,
+        or a file without triangles; OSError if it cannot be opened.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in DENSE_EXTENSIONS:
+        raise LatticeMeshError(
+            f"{path}: unknown mesh file extension {ext!r}; expected one of {DENSE_EXTENSIONS}"
+        )
+    with open(path, "rb"):
+        pass  # raises OSError (missing file, permissions) before any parser guesses
+    try:
+        if ext in (".vtk", ".vtp", ".vtu"):
+            import pyvista as pv
+
+            data = pv.read(path)
+            surface = data.extract_surface(algorithm=None).triangulate()
+            vertices = np.asarray(surface.points, dtype=np.float64)
+            faces = np.asarray(surface.faces).reshape(-1, 4)[:, 1:]
+        else:
+            import trimesh
+
+            loaded = trimesh.load(path, process=False, force="mesh")
+            vertices = np.asarray(loaded.vertices, dtype=np.float64)
+            faces = np.asarray(loaded.faces, dtype=np.int64)
+    except LatticeMeshError:
+        raise
+    except Exception as exc:  # the readers raise many unrelated types on garbage
+        raise LatticeMeshError(f"{path}: cannot read mesh: {exc}") from exc
+    if len(faces) == 0:
+        raise LatticeMeshError(f"{path}: file holds no triangles")
+    return vertices, faces.astype(np.int64)
+
+
+# -- command line --------------------------------------------------------------------------------
+
+
+def add_parser(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``lattice convert`` (registered lazily by :mod:`lattice_core.cli`)."""
+    parser.add_argument(
+        "input", metavar="DENSE", help=f"dense mesh ({', '.join(DENSE_EXTENSIONS)})"
+    )
+    parser.add_argument("-o", "--output", required=True, type=Path, help="output .lat file")
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument(
+        "--tolerance",
+        type=_fraction,
+        help="wanted RMS distance relative to the bounding-box diagonal (default 0.001 = 0.1 %%)",
+    )
+    size.add_argument("--faces", type=_face_count, help="lattice triangle count (before quads)")
+    parser.add_argument("--no-features", action="store_true", help="no crease detection")
+    parser.add_argument("--no-quads", action="store_true", help="keep an all-triangle lattice")
+    parser.add_argument(
+        "--keep", choices=("all", "largest"), default="all", help="components to keep"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the samplers")
+    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    parser.set_defaults(func=_run_convert)
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1) (0.001 = 0.1 %), got {value}")
+    return value
+
+
+def _face_count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < MIN_FACES:
+        raise argparse.ArgumentTypeError(f"must be >= {MIN_FACES}, got {value}")
+    return value
+
+
+def _run_convert(args: argparse.Namespace) -> int:
+    if args.output.suffix.lower() != ".lat":
+        raise LatticeMeshError(f"{args.output}: output must be a .lat file")
+    vertices, faces = read_dense(args.input)
+    last = {"stage": None}
+
+    def progress(stage: str, fraction: float) -> None:
+        if stage != last["stage"] or fraction >= 1.0:
+            print(f"[convert] {stage} {fraction * 100:3.0f} %", file=sys.stderr, flush=True)
+            last["stage"] = stage
+
+    result = convert_with_report(
+        vertices,
+        faces,
+        args.tolerance,
+        args.faces,
+        features=not args.no_features,
+        quads=not args.no_quads,
+        progress=progress,
+        seed=args.seed,
+        keep=args.keep,
+        metadata={"source": Path(args.input).name},
+    )
+    args.output.write_bytes(result.data)
+    report = result.report
+    if args.json:
+        print(json.dumps({"output": str(args.output), **report.as_dict()}))
+    else:
+        print(report.clean.summary(), file=sys.stderr)
+        print(f"wrote {args.output}")
+        print(report.summary())
+        if not report.reached:
+            print(
+                f"warning: tolerance {report.tolerance} not reached "
+                f"(RMS {report.rel_rms:.3g}); raise --faces cap or loosen it",
+                file=sys.stderr,
+            )
+    return 0

@@ -1,0 +1,168 @@
+"""Slice images with their placement in model (world) coordinates, for a CT-with-model view.
+
+A slice is a plane of samples at one index along an axis. Its image has columns along the first
+in-plane index axis and rows along the second (axes in increasing order); coronal and sagittal
+images are flipped vertically when needed so that world +z (superior in LPS and RAS) is up.
+:attr:`SliceImage.pixel_to_world` maps ``(column, row, 0, 1)`` at pixel centres to world mm, so
+a viewer can place the PNG exactly where the model's surface cuts through it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lattice_core.volume.contours import parse_axis
+from lattice_core.volume.data import Volume, VolumeError
+
+_AXIS_NAMES = ("x", "y", "z")
+
+
+@dataclass(frozen=True, eq=False)
+class SliceImage:
+    """One slice rendered with a window.
+
+    Attributes:
+        pixels: (H, W) uint8 grey values after the window.
+        values: (H, W) the raw samples in the same layout.
+        axis: 0, 1, 2 (index axis normal to the slice); index: the slice index.
+        position_mm: signed distance (mm) of the plane from the world origin along the unit
+            direction of the axis.
+        window: (center, width) in volume units.
+        pixel_to_world: (4, 4) maps (column, row, 0, 1) at pixel centres to world mm; its third
+            column is the unit plane normal.
+        corners: (4, 3) world mm of the image's outer corners: top-left, top-right,
+            bottom-right, bottom-left (half a pixel beyond the corner pixel centres).
+    """
+
+    pixels: np.ndarray
+    values: np.ndarray
+    axis: int
+    index: int
+    position_mm: float
+    window: tuple[float, float]
+    pixel_to_world: np.ndarray
+    corners: np.ndarray
+
+    def sidecar(self, image_name: str, volume: Volume) -> dict:
+        """JSON-ready placement record for the PNG (technical fields only, no patient data)."""
+        height, width = self.pixels.shape
+        names = ("top_left", "top_right", "bottom_right", "bottom_left")
+        return {
+            "image": image_name,
+            "axis": _AXIS_NAMES[self.axis],
+            "index": self.index,
+            "position_mm": self.position_mm,
+            "width": width,
+            "height": height,
+            "pixel_spacing_mm": [
+                float(np.linalg.norm(self.pixel_to_world[:3, 0])),
+                float(np.linalg.norm(self.pixel_to_world[:3, 1])),
+            ],
+            "window": {"center": self.window[0], "width": self.window[1]},
+            "pixel_to_world": self.pixel_to_world.tolist(),
+            "corners_mm": {n: c.tolist() for n, c in zip(names, self.corners, strict=True)},
+            "space": volume.metadata.get("space"),
+            "modality": volume.modality,
+        }
+
+
+def default_window(volume: Volume) -> tuple[float, float]:
+    """The file's window when it has one (DICOM), else the 0.5-99.5 % intensity range."""
+    window = volume.metadata.get("window")
+    if window:
+        return float(window[0]), float(window[1])
+    lo, hi = np.percentile(volume.data, [0.5, 99.5])
+    width = float(hi - lo) if hi > lo else 1.0
+    return float(lo + hi) / 2, width
+
+
+def extract_slice(
+    volume: Volume,
+    *,
+    axis: str | int = "z",
+    index: int | None = None,
+    position_mm: float | None = None,
+    window: tuple[float, float] | None = None,
+) -> SliceImage:
+    """The slice at ``index`` (or nearest to ``position_mm``) along ``axis``, windowed.
+
+    Args:
+        axis: ``"x"|"y"|"z"`` (or ``i|j|k``): the index axis normal to the slice.
+        index: slice index, 0 <= index < shape[axis]. Exactly one of index / position_mm.
+        position_mm: plane position as the signed distance from the world origin along the
+            axis' unit direction (for an axis-aligned volume, the world x/y/z coordinate); the
+            nearest slice is taken; more than half a slice outside the volume raises.
+        window: (center, width) in volume units, width > 0; default :func:`default_window`.
+    """
+    axis = parse_axis(axis)
+    n = volume.shape[axis]
+    step = volume.affine[:3, axis]
+    unit = step / np.linalg.norm(step)
+    if (index is None) == (position_mm is None):
+        raise VolumeError("give exactly one of index and position_mm")
+    if position_mm is not None:
+        along = float(step @ unit)
+        continuous = (float(position_mm) - float(volume.affine[:3, 3] @ unit)) / along
+        if not -0.5 <= continuous <= n - 0.5:
+            first = float(volume.affine[:3, 3] @ unit)
+            raise VolumeError(
+                f"position {position_mm} mm is outside the volume along {_AXIS_NAMES[axis]} "
+                f"(slices from {first:.3f} to {first + (n - 1) * along:.3f} mm)"
+            )
+        index = int(np.clip(np.rint(continuous), 0, n - 1))
+    if int(index) != index or not 0 <= index < n:
+        raise VolumeError(f"index={index} is outside 0..{n - 1} along {_AXIS_NAMES[axis]}")
+    index = int(index)
+    center, width = default_window(volume) if window is None else window
+    if not (np.isfinite(center) and np.isfinite(width) and width > 0):
+        raise VolumeError(f"window=({center}, {width}) needs a finite center and a width > 0")
+
+    u, v = [a for a in range(3) if a != axis]
+    values = np.take(np.asarray(volume.data), index, axis=axis).T  # rows along v, columns along u
+    origin_ijk = np.zeros(3)
+    origin_ijk[axis] = index
+    row_step = np.zeros(3)
+    row_step[v] = 1.0
+    flip = axis != 2 and float(volume.affine[2, v]) > 0
+    if flip:
+        values = values[::-1]
+        origin_ijk[v] = volume.shape[v] - 1
+        row_step[v] = -1.0
+    col_step = np.zeros(3)
+    col_step[u] = 1.0
+    placement = np.eye(4)
+    placement[:3, 0] = volume.affine[:3, :3] @ col_step
+    placement[:3, 1] = volume.affine[:3, :3] @ row_step
+    placement[:3, 2] = unit
+    placement[:3, 3] = volume.index_to_world(origin_ijk[None])[0]
+    height, width_px = values.shape
+    pixel_corners = np.array(
+        [[-0.5, -0.5], [width_px - 0.5, -0.5], [width_px - 0.5, height - 0.5], [-0.5, height - 0.5]]
+    )
+    corners = pixel_corners @ placement[:3, :2].T + placement[:3, 3]
+    scaled = (values.astype(np.float64) - (center - width / 2)) / width
+    pixels = np.clip(np.rint(scaled * 255), 0, 255).astype(np.uint8)
+    position = float(placement[:3, 3] @ unit)
+    return SliceImage(
+        pixels, values, axis, index, position, (float(center), float(width)), placement, corners
+    )
+
+
+def write_slice_png(image: SliceImage, path: str | Path, volume: Volume) -> tuple[Path, Path]:
+    """Write ``image`` as an 8-bit grey PNG and its placement as ``<name>.json`` beside it.
+
+    Returns (png path, json path).
+    """
+    from PIL import Image
+
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise VolumeError(f"{path}: slice images are written as .png")
+    Image.fromarray(np.ascontiguousarray(image.pixels)).save(path, format="PNG")
+    sidecar = path.with_suffix(".json")
+    sidecar.write_text(json.dumps(image.sidecar(path.name, volume), indent=2) + "\n")
+    return path, sidecar

@@ -1,0 +1,195 @@
+"""Dense mesh -> Lattice conversion on generated shapes: tolerance reached, topology kept,
+report consistent with the .lat bytes, clear errors for bad input, the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from lattice_core import LatticeMesh, LatticeMeshError, codec
+from lattice_core.cli import main
+from lattice_core.convert import convert, convert_with_report, read_dense
+from lattice_core.features import merge_quads, sharp_edges
+from tests.test_simplify import genus_two
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    s = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    return np.asarray(s.vertices), np.asarray(s.faces)
+
+
+@pytest.fixture(scope="module")
+def torus():
+    t = trimesh.creation.torus(
+        major_radius=1.0, minor_radius=0.35, major_sections=64, minor_sections=32
+    )
+    return np.asarray(t.vertices), np.asarray(t.faces)
+
+
+def test_sphere_reaches_the_tolerance_and_the_report_matches_the_file(sphere):
+    result = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
+    rep = result.report
+    assert rep.reached and rep.rel_rms <= 1e-3
+    assert rep.rel_hausdorff < 10 * 1e-3
+    assert rep.bytes == len(result.data)
+    decoded = codec.decode(result.data)
+    assert np.array_equal(decoded.vertices, result.mesh.vertices)
+    assert rep.lattice_vertices == result.mesh.n_vertices == decoded.n_vertices
+    assert rep.rms == pytest.approx(rep.rel_rms * rep.diagonal)
+    assert result.mesh.topology.genus() == 0
+    # A looser tolerance needs no more bytes.
+    loose = convert_with_report(*sphere, tolerance=4e-3, n_samples=20_000).report
+    assert loose.reached and loose.bytes <= rep.bytes
+
+
+def test_torus_at_a_fixed_face_count(torus):
+    mesh = convert(*torus, max_faces=120)
+    tri_count = sum(len(f) - 2 for f in mesh.faces)
+    assert tri_count <= 120
+    assert mesh.topology.genus() == 1
+
+
+def test_bumpy_genus_two_reaches_the_tolerance():
+    v, f = genus_two()
+    result = convert_with_report(v, f, tolerance=2e-3, n_samples=20_000)
+    assert result.report.reached and result.report.rel_rms <= 2e-3
+    assert result.mesh.topology.genus() == 2
+    assert result.report.tries[-1][1] <= 2e-3 or any(r <= 2e-3 for _, r in result.report.tries)
+
+
+def test_sharp_box_edges_become_creases():
+    box = trimesh.creation.box(extents=(2.0, 1.5, 1.0))
+    v, f = box.vertices, box.faces
+    for _ in range(3):
+        v, f = trimesh.remesh.subdivide(v, f)
+    sharp = convert_with_report(v, f, max_faces=100, n_samples=10_000)
+    smooth = convert_with_report(v, f, max_faces=100, features=False, n_samples=10_000)
+    assert sharp.report.creases >= 12 and smooth.report.creases == 0
+    assert (sharp.mesh.edge_weights == 0).sum() == sharp.report.creases
+    assert sharp.report.rel_hausdorff < 0.3 * smooth.report.rel_hausdorff
+    assert sharp.report.rel_rms < 1e-3
+
+
+def test_quad_merging_pairs_flat_triangles_and_keeps_crease_edges():
+    n = 6
+    t = np.linspace(0.0, 1.0, n + 1)
+    x, y = np.meshgrid(t, t, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    f = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
+    faces = merge_quads(v, f)
+    assert sum(len(q) == 4 for q in faces) == n * n  # every grid square back to a quad
+    mesh = LatticeMesh(v, faces)
+    assert mesh.topology.euler_characteristic() == 1
+    diagonal = np.array([[a[0, 0], c[0, 0]]])
+    kept = merge_quads(v, f, keep_edges=diagonal)
+    assert sum(len(q) == 4 for q in kept) == n * n - 1
+    LatticeMesh(v, kept).edge_index(int(a[0, 0]), int(c[0, 0]))
+
+
+def test_sharp_edges_of_a_box_lie_on_its_twelve_edges():
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    v, f = trimesh.remesh.subdivide(box.vertices, box.faces)
+    sharp = sharp_edges(v, f, angle_deg=50.0)
+    assert sharp.n_edges == 12 * 2  # each box edge split once
+    on_two_faces = (np.isclose(np.abs(sharp.points), 1.0).sum(axis=1)) >= 2
+    assert on_two_faces.all()
+
+
+def test_soup_and_non_manifold_input_are_repaired_and_reported(sphere):
+    v, f = sphere
+    soup_v = v[f].reshape(-1, 3)
+    soup_f = np.arange(len(soup_v)).reshape(-1, 3)
+    # A stray face on edge (0, 1) of the first triangle, reaching to a far vertex.
+    fin = np.vstack([soup_f, [[1, 0, 3 * 500 + 2]]])
+    rep = convert_with_report(soup_v, fin, max_faces=100, n_samples=5000).report
+    assert rep.clean.merged_vertices == len(soup_v) - len(v)
+    assert rep.clean.nonmanifold_edges == 1 and rep.clean.nonmanifold_faces_dropped == 1
+    assert rep.clean.boundary_loops == ()
+
+
+@pytest.mark.parametrize(
+    ("vertices", "faces", "kwargs", "message"),
+    [
+        (np.zeros((0, 3)), np.zeros((0, 3), dtype=int), {}, "empty"),
+        (np.array([[0, 0, 0], [1, 0, 0], [0, 1, np.nan]]), np.array([[0, 1, 2]]), {}, "vertex 2"),
+        (np.eye(3), np.array([[0, 1, 5]]), {}, "face 0"),
+        (np.eye(3), np.array([[0, 1, 2]]), {}, "only 1 usable faces"),
+        (np.eye(3), np.array([[0, 1, 2]]), {"tolerance": 2.0}, "tolerance"),
+        (np.eye(3), np.array([[0, 1, 2]]), {"max_faces": 3}, "max_faces"),
+    ],
+)
+def test_bad_input_gives_clear_errors(vertices, faces, kwargs, message):
+    with pytest.raises(LatticeMeshError, match=message):
+        convert(vertices, faces, **kwargs)
+
+
+def test_non_orientable_input_is_an_error():
+    n = 8
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    # Moebius strip: the strip's edge pair turns half a revolution around the circle.
+    inner = np.stack(
+        [
+            np.cos(t) * (1 - 0.3 * np.cos(t / 2)),
+            np.sin(t) * (1 - 0.3 * np.cos(t / 2)),
+            -0.3 * np.sin(t / 2),
+        ],
+        1,
+    )
+    outer = np.stack(
+        [
+            np.cos(t) * (1 + 0.3 * np.cos(t / 2)),
+            np.sin(t) * (1 + 0.3 * np.cos(t / 2)),
+            0.3 * np.sin(t / 2),
+        ],
+        1,
+    )
+    v = np.vstack([inner, outer])
+    faces = []
+    for i in range(n):
+        j = (i + 1) % n
+        a, b, c, d = i, j, n + j, n + i
+        if j == 0:  # the twist: inner meets outer
+            b, c = n + j, j
+        faces += [[a, b, c], [a, c, d]]
+    with pytest.raises(LatticeMeshError, match="not orientable"):
+        convert(v, np.array(faces), max_faces=24)
+
+
+def test_read_dense_formats_and_unreadable_files(tmp_path, torus):
+    mesh = trimesh.Trimesh(*torus, process=False)
+    for ext in ("stl", "obj", "ply", "off"):
+        path = tmp_path / f"t.{ext}"
+        mesh.export(path)
+        _, f = read_dense(path)
+        assert len(f) == len(torus[1])
+    garbage = tmp_path / "bad.ply"
+    garbage.write_bytes(b"ply\nformat nonsense\n\x00\x01")
+    with pytest.raises(LatticeMeshError, match=r"bad\.ply"):
+        read_dense(garbage)
+    with pytest.raises(LatticeMeshError, match="extension"):
+        read_dense(tmp_path / "x.xyz")
+    with pytest.raises(OSError):
+        read_dense(tmp_path / "missing.stl")
+
+
+def test_cli_convert_writes_the_file_and_reports_json(tmp_path, torus, capsys):
+    src = tmp_path / "torus.stl"
+    trimesh.Trimesh(*torus, process=False).export(src)
+    out = tmp_path / "torus.lat"
+    assert main(["convert", str(src), "-o", str(out), "--faces", "80", "--json"]) == 0
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert report["bytes"] == out.stat().st_size
+    assert report["lattice_faces"] <= 80
+    assert "[convert]" in captured.err
+    assert codec.decode(out.read_bytes()).n_vertices == report["lattice_vertices"]
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 0 0 0\nf 1 2 3\n")
+    assert main(["convert", str(bad), "-o", str(out), "--faces", "80"]) == 2
+    assert "bad.obj" in capsys.readouterr().err
