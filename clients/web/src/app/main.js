@@ -9,6 +9,7 @@ import { buildStencil } from "../lattice/rounding.js";
 import { LatticeSurface } from "../lattice/tessellate.js";
 import { Connection } from "./connection.js";
 import { userMessage } from "./errors.js";
+import { Player, readRecording, transportPosition } from "./recording.js";
 import {
   matmul,
   nodeMatrix,
@@ -19,6 +20,7 @@ import {
   trackDuration,
   trackPose,
 } from "./scene.js";
+import { sha256Hex } from "./sha256.js";
 import { $, clock, el, enableControls, fill, toast } from "./ui.js";
 import { Viewer, matrixFromRows, rowsFromMatrix } from "./viewer.js";
 
@@ -27,11 +29,21 @@ const STAGE = new Set(["host", "presenter", "bot"]);
 const PIN = 0xffcc00;
 const IDENTITY = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
 const POINTER_COLORS = [0x4cc9f0, 0xf72585, 0x80ed99, 0xffa62b, 0xb388eb];
+const STENCIL_CACHE = 32; // stencils of custom weight sets kept (a few MB at most)
 
 /**
  * @typedef {import("./scene.js").Scene} Scene
  * @typedef {{base: ReturnType<typeof createLatticeMesh>, stencil: import("../lattice/rounding.js").RoundingStencil}} Model
  * @typedef {{model: string, weights: string, vertices: string, surface: LatticeSurface | null, build: number}} Entry
+ * @typedef {object} Replay  a replay session's recording and where it is shown
+ * @property {string} sha256
+ * @property {string} name
+ * @property {Player | null} player  null until the recording is downloaded and read
+ * @property {number} duration  s (meta.duration until the recording is read)
+ * @property {number} position  s, the transport's position at the last frame
+ * @property {number | null} preview  s, the host's scrubber while dragging (not sent yet)
+ * @property {string | null} damage  where a damaged recording stops
+ * @property {number | null} changedAt  server time (s) the replayed scene last moved
  */
 
 /**
@@ -74,6 +86,8 @@ class App {
     this.models = new Map();
     /** @type {Map<string, Entry>} */
     this.entries = new Map();
+    /** @type {Map<string, import("../lattice/rounding.js").RoundingStencil>} model|weights -> stencil */
+    this.stencils = new Map();
     /** @type {Map<string, [string, number, number, number]>} */
     this.pointers = new Map();
     /** @type {Map<string, number[]>} key "by|node" */
@@ -85,6 +99,10 @@ class App {
     /** @type {Map<string, {key: string, points: {patch: number, u: number, v: number}[]}>} */
     this.incisionPaths = new Map();
     this.status = "connecting";
+    /** @type {Replay | null} set when the session's meta names a recording */
+    this.replay = null;
+    /** @type {Promise<void> | null} */
+    this.sessionInfo = null;
     this.applyingCamera = false;
     this.builds = 0;
     /** @type {string | null} node the gizmo edits */
@@ -98,7 +116,16 @@ class App {
       status: (status, detail) => this.onStatus(status, detail),
       error: (code, message) => toast(userMessage({ code, message })),
     });
-    this.viewer.onFrame = () => this.updateMatrices();
+    /** Overlays and panels are due at the next frame (set by requestRefresh). */
+    this.stale = false;
+    this.viewer.onFrame = () => {
+      if (this.stale) {
+        this.stale = false;
+        this.updateOverlays();
+        this.updatePanels();
+      }
+      this.updateMatrices();
+    };
     this.viewer.onCamera = throttle(100, () => this.sendCamera());
     this.viewer.onDrag = () => this.onGizmo(false);
     this.viewer.onDragEnd = () => this.onGizmo(true);
@@ -112,6 +139,12 @@ class App {
 
   get scene() {
     return this.conn.scene;
+  }
+
+  /** The scene whose nodes are shown: the recording's at the replay position in a replay
+   * session (participants and chat stay those of the live scene), else the live one. */
+  get shown() {
+    return this.replay ? (this.replay.player?.scene ?? null) : this.conn.scene;
   }
 
   get role() {
@@ -145,6 +178,15 @@ class App {
         if (record.by === this.me && this.localDrag?.node === record.node) this.localDrag = null;
       }
     }
+    if (!this.replay) this.showNodes(scene);
+    this.refreshAll();
+  }
+
+  /**
+   * Views for the nodes of a scene: new ones built, removed ones dropped, changed ones updated.
+   * @param {Scene} scene
+   */
+  showNodes(scene) {
     for (const id of this.entries.keys()) {
       if (!scene.nodes.has(id)) {
         this.entries.delete(id);
@@ -152,7 +194,78 @@ class App {
       }
     }
     for (const id of scene.nodes.keys()) this.ensureView(id);
-    this.refreshAll();
+  }
+
+  // -- replay sessions (docs/protocol.md section 13) -----------------------------------------
+  /** Read the session's meta once; in a replay session download and read the recording. */
+  loadSession() {
+    const session = this.conn.welcome?.session;
+    if (this.sessionInfo || !session) return;
+    const auth = { headers: { Authorization: `Bearer ${this.token}` } };
+    this.sessionInfo = (async () => {
+      const r = await fetch(`/api/sessions/${encodeURIComponent(session)}`, auth);
+      if (!r.ok) throw new Error(`session info: HTTP ${r.status}`);
+      const meta = (await r.json()).meta ?? {};
+      if (typeof meta.replay !== "string") return;
+      /** @type {Replay} */
+      const replay = {
+        sha256: meta.replay,
+        name: String(meta.name ?? ""),
+        player: null,
+        duration: Number(meta.duration) || 0,
+        position: 0,
+        preview: null,
+        damage: null,
+        changedAt: null,
+      };
+      this.replay = replay;
+      this.refreshAll();
+      const got = await fetch(`/api/replays/${replay.sha256}`, auth);
+      if (!got.ok) throw new Error(`recording ${replay.sha256.slice(0, 8)}: HTTP ${got.status}`);
+      const data = new Uint8Array(await got.arrayBuffer());
+      if (sha256Hex(data) !== replay.sha256) throw new Error(`recording ${replay.sha256.slice(0, 8)}: the download does not match its sha256`);
+      const recording = readRecording(data);
+      replay.damage = recording.damage?.message ?? null;
+      if (replay.damage) toast(replay.damage);
+      replay.player = await Player.open(recording);
+      replay.duration = replay.player.duration;
+      this.syncReplay(true);
+    })();
+    this.sessionInfo.catch((err) => {
+      this.sessionInfo = null; // tried again on the next welcome
+      toast(userMessage(err));
+    });
+  }
+
+  /**
+   * Bring the replayed scene to the transport's position (or the host's scrubber preview) now;
+   * when it moved, show its nodes, marks and panels.
+   * @param {boolean} [force] show the scene even when it did not move
+   */
+  syncReplay(force = false) {
+    const replay = this.replay;
+    const player = replay?.player;
+    const live = this.conn.scene;
+    if (!replay || !player || !live) return;
+    replay.position = replay.preview ?? transportPosition(live.playback, this.conn.serverTime(), replay.duration);
+    const target = player.targetIndex(replay.position);
+    if (target === player.index && !force) return;
+    player
+      .moveTo(target)
+      .then((changed) => {
+        if (!changed && !force) return;
+        replay.changedAt = this.conn.serverTime();
+        this.showNodes(player.scene);
+        this.requestRefresh();
+      })
+      .catch((err) => toast(userMessage(err)));
+  }
+
+  /** Refresh overlays and panels once at the next frame: surfaces built or moved one after the
+   * other (a replay jump rebuilds several) cost one refresh, not one each. */
+  requestRefresh() {
+    this.stale = true;
+    this.viewer.render();
   }
 
   refreshAll() {
@@ -185,11 +298,12 @@ class App {
   loadModel(sha) {
     let model = this.models.get(sha);
     if (!model) {
-      model = fetch(`/api/models/${sha}`, { headers: { Authorization: `Bearer ${this.token}` } })
+      const embedded = this.replay?.player?.recording.models.get(sha);
+      model = (embedded ? Promise.resolve(embedded) : fetch(`/api/models/${sha}`, { headers: { Authorization: `Bearer ${this.token}` } })
         .then((r) => {
           if (!r.ok) throw new Error(`model ${sha.slice(0, 8)}: HTTP ${r.status}`);
           return r.arrayBuffer();
-        })
+        }))
         .then((buffer) => {
           const base = createLatticeMesh(decodeLattice(new Uint8Array(buffer)));
           return { base, stencil: buildStencil(base) };
@@ -205,7 +319,7 @@ class App {
    * @param {string} id
    */
   ensureView(id) {
-    const node = /** @type {import("./scene.js").SceneNode} */ (this.scene?.nodes.get(id));
+    const node = /** @type {import("./scene.js").SceneNode} */ (this.shown?.nodes.get(id));
     const weights = keyOf(node.vertexWeights) + keyOf(node.edgeWeights);
     const vertices = keyOf(node.vertices);
     const entry = this.entries.get(id);
@@ -216,7 +330,7 @@ class App {
           entry.surface?.setVertices(this.positions(model, node));
           const view = this.viewer.nodes.get(id);
           if (view) this.viewer.refresh(view);
-          this.refreshAll();
+          this.requestRefresh();
         });
       }
       return;
@@ -226,9 +340,13 @@ class App {
     const fresh = { model: node.model, weights, vertices, surface: null, build };
     this.entries.set(id, fresh);
     this.loadModel(node.model)
-      .then((model) => {
+      // One build per task: the page stays responsive, and a build superseded meanwhile (a
+      // replay scrubbed on) is skipped before it starts.
+      .then((model) => new Promise((resolve) => window.setTimeout(() => resolve(model), 0)))
+      .then((/** @type {Model} */ model) => {
         if (this.entries.get(id)?.build !== build) return; // superseded meanwhile
-        const current = /** @type {import("./scene.js").SceneNode} */ (this.scene?.nodes.get(id));
+        const current = this.shown?.nodes.get(id);
+        if (!current) return; // gone meanwhile (a replay moved on)
         const custom = current.vertexWeights.size > 0 || current.edgeWeights.size > 0;
         const mesh = createLatticeMesh({
           vertices: this.positions(model, current),
@@ -238,17 +356,34 @@ class App {
           vertexWeights: withOverrides(model.base.vertexWeights, current.vertexWeights),
           edgeWeights: withOverrides(model.base.edgeWeights, current.edgeWeights),
         });
-        fresh.surface = new LatticeSurface(mesh, custom ? buildStencil(mesh) : model.stencil);
+        fresh.surface = new LatticeSurface(mesh, custom ? this.stencil(node.model, weights, mesh) : model.stencil);
         fresh.vertices = keyOf(current.vertices);
         this.viewer.addNode(id, fresh.surface);
         if (!this.viewer.framed && !this.state.follow) {
           this.updateMatrices();
           this.viewer.frameAll();
         }
-        this.refreshAll();
+        this.requestRefresh();
         this.showTriangles();
       })
       .catch((err) => toast(`${userMessage("model")} ${err.message ?? err}`));
+  }
+
+  /**
+   * The rounding stencil of a model with custom weights, kept for the last few weight sets
+   * (a replay scrubbed back and forth meets the same ones again).
+   * @param {string} sha
+   * @param {string} weights key of the node's weight overrides
+   * @param {ReturnType<typeof createLatticeMesh>} mesh
+   */
+  stencil(sha, weights, mesh) {
+    const key = `${sha}|${weights}`;
+    let stencil = this.stencils.get(key);
+    if (stencil) this.stencils.delete(key);
+    else stencil = buildStencil(mesh);
+    this.stencils.set(key, stencil);
+    if (this.stencils.size > STENCIL_CACHE) this.stencils.delete(/** @type {string} */ (this.stencils.keys().next().value));
+    return stencil;
   }
 
   /**
@@ -264,9 +399,13 @@ class App {
 
   /** Node world matrices: scene transform, tracks at the playback position, drags. */
   updateMatrices() {
-    const scene = this.scene;
-    if (!scene) return;
-    const t = this.conn.serverTime();
+    const live = this.scene;
+    if (!live) return;
+    this.syncReplay();
+    const replay = this.replay;
+    const scene = this.shown ?? live;
+    // A replay's recorded tracks animate at the recorded server time (format section 13.3).
+    const t = replay?.player ? replay.player.recording.t0 + replay.position : this.conn.serverTime();
     /** @type {Map<string, number[]>} */
     const override = new Map();
     for (const [key, m] of this.drags) override.set(key.slice(key.indexOf("|") + 1), m);
@@ -283,22 +422,25 @@ class App {
       material.transparent = node.opacity < 1;
       material.depthWrite = node.opacity >= 1;
     }
-    const playing = segmentAt(scene.playback, t)[0] || scene.playback.current[0];
-    this.viewer.animate = playing && scene.tracks.size > 0;
-    const duration = trackDuration(scene);
-    const position = playbackPosition(scene, t);
+    const now = this.conn.serverTime();
+    const transport = live.playback;
+    const playing = segmentAt(transport, now)[0] || transport.current[0];
+    // A replay moves while its transport plays, or until a scheduled change takes effect.
+    this.viewer.animate = replay ? playing || now < transport.current[3] : playing && scene.tracks.size > 0;
+    const duration = replay ? replay.duration : trackDuration(scene);
+    const position = replay ? replay.position : playbackPosition(scene, t);
     $("time").textContent = `${clock(position)} / ${clock(duration)}`;
     const seek = $("seek");
     seek.max = String(duration || 1);
-    if (document.activeElement !== seek) seek.value = String(position);
-    $("play").textContent = scene.playback.current[0] ? "Pause" : "Play";
+    if (document.activeElement !== seek && replay?.preview == null) seek.value = String(position);
+    $("play").textContent = transport.current[0] ? "Pause" : "Play";
   }
 
   /** Pins, pointers and incision lines of every shown node, on the current tessellation. */
   updateOverlays() {
-    const scene = this.scene;
-    if (!scene) return;
-    const colors = [...scene.participants.keys()].sort();
+    const scene = this.shown;
+    if (!scene || !this.scene) return;
+    const colors = [...this.scene.participants.keys()].sort();
     for (const [id, view] of this.viewer.nodes) {
       const pins = [];
       for (const ann of scene.annotations.values()) {
@@ -351,11 +493,14 @@ class App {
   }
 
   updatePanels() {
-    const scene = this.scene;
-    if (!scene) return;
-    const people = scene.participants;
-    const nameOf = (/** @type {string} */ by) => people.get(by)?.name || by;
-    const edit = CONTENT.has(this.role ?? "");
+    const live = this.scene;
+    if (!live) return;
+    const scene = this.shown ?? live;
+    const people = live.participants;
+    const recorded = scene.participants;
+    const nameOf = (/** @type {string} */ by) => people.get(by)?.name || recorded.get(by)?.name || by;
+    // A replayed scene is not edited: the live session has no nodes to edit.
+    const edit = CONTENT.has(this.role ?? "") && !this.replay;
     fill($("nodes"), [...scene.nodes].map(([id, node]) => {
       const visible = el("input", { type: "checkbox", checked: node.visible, className: "edit", title: "visible" });
       visible.onchange = () => this.api.setVisible(id, visible.checked).catch(() => this.updatePanels());
@@ -370,12 +515,12 @@ class App {
     }));
     fill($("annotations"), [...scene.annotations.values()].map((a) =>
       el("li", {}, a.text, el("span", { className: "muted" }, ` (${nameOf(a.by)})`))));
-    fill($("chat"), scene.chat.map((m) => el("li", {}, el("b", {}, nameOf(m.by)), `: ${m.text}`)));
+    fill($("chat"), live.chat.map((m) => el("li", {}, el("b", {}, nameOf(m.by)), `: ${m.text}`)));
     fill($("people"), [...people.values()].filter((p) => p.online).map((p) =>
       el("li", {}, p.name, el("span", { className: "muted" }, ` ${p.role}`))));
     const chat = $("chat");
     chat.scrollTop = chat.scrollHeight;
-    $("session").textContent = this.conn.welcome?.session ?? "";
+    $("session").textContent = this.replay?.name || (this.conn.welcome?.session ?? "");
     $("me").textContent = this.me ? `${nameOf(this.me)} (${this.role})` : "";
     enableControls(edit, STAGE.has(this.role ?? ""));
     if (!edit && this.viewer.selected) this.viewer.select(null);
@@ -395,6 +540,7 @@ class App {
     badge.dataset.state = status;
     badge.textContent = detail ? `${status} ${detail}` : status;
     if (status === "closed" && detail) toast(userMessage(closeCode(detail)));
+    if (status === "live") this.loadSession();
   }
 
   // -- ephemeral lane ------------------------------------------------------------------------
@@ -446,7 +592,7 @@ class App {
    */
   onGizmo(end) {
     const id = this.viewer.selected;
-    const scene = this.scene;
+    const scene = this.shown;
     if (!id || !scene?.nodes.has(id)) return;
     this.viewer.proxy.updateMatrix();
     const transform = this.localTransform(id, rowsFromMatrix(this.viewer.proxy.matrix));
@@ -471,7 +617,7 @@ class App {
    * @param {number[]} world
    */
   localTransform(id, world) {
-    const scene = /** @type {Scene} */ (this.scene);
+    const scene = /** @type {Scene} */ (this.shown);
     const node = /** @type {import("./scene.js").SceneNode} */ (scene.nodes.get(id));
     const t = playbackPosition(scene, this.conn.serverTime());
     let pose = IDENTITY;
@@ -497,8 +643,20 @@ class App {
     $("gizmo-move").onclick = () => gizmo("translate");
     $("gizmo-rotate").onclick = () => gizmo("rotate");
     $("gizmo-off").onclick = () => gizmo(null);
-    $("play").onclick = () => (this.scene?.playback.current[0] ? this.api.pause() : this.api.play({ loop: true })).catch(() => {});
-    $("seek").onchange = () => this.api.seek(Number($("seek").value)).catch(() => {});
+    $("play").onclick = () => this.togglePlay().catch(() => {});
+    // A replay's scrubber previews locally while dragged and sends one seek on release.
+    $("seek").oninput = () => {
+      if (!this.replay) return;
+      this.replay.preview = Number($("seek").value);
+      this.updateMatrices();
+    };
+    $("seek").onchange = () => {
+      const replay = this.replay;
+      this.api.seek(Number($("seek").value)).catch(() => {}).finally(() => {
+        if (replay) replay.preview = null;
+        this.updateMatrices();
+      });
+    };
     $("rate").onchange = () => this.api.setRate(Number($("rate").value)).catch(() => {});
     $("chat-form").onsubmit = (/** @type {Event} */ e) => {
       e.preventDefault();
@@ -540,6 +698,16 @@ class App {
     }
   }
 
+  /** Play or pause; a replay plays once (from the start when it is at its end). */
+  async togglePlay() {
+    const scene = this.scene;
+    if (scene?.playback.current[0]) return this.api.pause();
+    const replay = this.replay;
+    if (!replay) return this.api.play({ loop: true });
+    if (replay.position >= replay.duration) await this.api.seek(0);
+    return this.api.play();
+  }
+
   finishIncision() {
     const draft = this.draft;
     this.draft = [];
@@ -556,8 +724,10 @@ class App {
     return {
       /** Plain summary of the connection and the mirrored scene. */
       state() {
-        const s = app.scene;
+        const live = app.scene;
+        const s = app.shown;
         const t = app.conn.serverTime();
+        const replay = app.replay;
         return {
           status: app.status,
           synced: app.conn.synced,
@@ -570,14 +740,29 @@ class App {
           triangles: app.viewer.triangleCount(),
           frames: app.viewer.frames,
           shown: [...app.viewer.nodes.keys()],
+          building: [...app.entries.values()].filter((e) => !e.surface).length,
           nodes: s ? Object.fromEntries([...s.nodes].map(([k, n]) => [k, {
             name: n.name, model: n.model, opacity: n.opacity, visible: n.visible, transform: n.transform,
           }])) : {},
           annotations: s ? [...s.annotations].map(([k, a]) => ({ id: k, anchor: a.anchor, text: a.text, by: a.by })) : [],
           incisions: s ? [...s.incisions].map(([k, i]) => ({ id: k, node: i.node, points: i.points })) : [],
-          chat: s ? s.chat.map((m) => ({ by: m.by, text: m.text })) : [],
-          participants: s ? Object.fromEntries(s.participants) : {},
-          playback: s ? { playing: s.playback.current[0], position: playbackPosition(s, t), duration: trackDuration(s) } : null,
+          chat: live ? live.chat.map((m) => ({ by: m.by, text: m.text })) : [],
+          participants: live ? Object.fromEntries(live.participants) : {},
+          playback: live && !replay ? { playing: live.playback.current[0], position: playbackPosition(live, t), duration: trackDuration(live) } : null,
+          replay: replay ? {
+            sha256: replay.sha256,
+            name: replay.name,
+            loaded: replay.player !== null,
+            duration: replay.duration,
+            position: live ? transportPosition(live.playback, t, replay.duration) : 0,
+            playing: live ? segmentAt(live.playback, t)[0] : false,
+            rate: live ? segmentAt(live.playback, t)[2] : 1,
+            seq: replay.player?.seq ?? null,
+            ops: replay.player?.nOps ?? null,
+            hash: replay.player?.sceneHash() ?? null,
+            damage: replay.damage,
+            changedAt: replay.changedAt,
+          } : null,
           pointers: Object.fromEntries(app.pointers),
           drags: Object.fromEntries(app.drags),
           camera: {

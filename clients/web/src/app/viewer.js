@@ -91,6 +91,8 @@ export class Viewer {
     this.framed = false;
     this.frames = 0;
     this.pinGeometry = new THREE.SphereGeometry(1, 12, 8);
+    /** @type {Map<string, THREE.Material>} */
+    this.overlayMaterials = new Map();
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
   }
@@ -123,7 +125,15 @@ export class Viewer {
    * @param {LatticeSurface} surface
    */
   addNode(id, surface) {
-    this.removeNode(id);
+    const shown = this.nodes.get(id);
+    if (shown) {
+      // Same group and material, new geometry: disposing the material would release its
+      // shader program, and compiling it again is slow (seconds under software GL).
+      shown.surface = surface;
+      shown.diagonal = surface.scale;
+      this.tessellate(shown);
+      return shown;
+    }
     const group = new THREE.Group();
     group.matrixAutoUpdate = false;
     const material = new THREE.MeshStandardMaterial({ roughness: 0.55, side: THREE.DoubleSide });
@@ -155,14 +165,27 @@ export class Viewer {
 
   /** @param {NodeView} view */
   clearOverlays(view) {
+    // Overlay materials are shared (see overlayMaterial) and kept; line geometries are not.
     for (const child of [...view.overlays.children]) {
-      const line = /** @type {THREE.Line} */ (child);
-      if (child instanceof THREE.Line) {
-        line.geometry.dispose();
-        /** @type {THREE.Material} */ (line.material).dispose();
-      } else if (child instanceof THREE.Mesh) /** @type {THREE.Material} */ (child.material).dispose();
+      if (child instanceof THREE.Line) child.geometry.dispose();
       view.overlays.remove(child);
     }
+  }
+
+  /**
+   * One material per overlay kind and colour, kept for the page's lifetime (a handful): a
+   * material disposed and made again recompiles its shader program on every overlay update.
+   * @param {"pin" | "line"} kind
+   * @param {number} color
+   */
+  overlayMaterial(kind, color) {
+    const key = `${kind}:${color}`;
+    let material = this.overlayMaterials.get(key);
+    if (!material) {
+      material = kind === "pin" ? new THREE.MeshBasicMaterial({ color }) : new THREE.LineBasicMaterial({ color });
+      this.overlayMaterials.set(key, material);
+    }
+    return material;
   }
 
   /**
@@ -286,7 +309,7 @@ export class Viewer {
   setOverlays(view, pins, lines) {
     this.clearOverlays(view);
     for (const pin of pins) {
-      const mesh = new THREE.Mesh(this.pinGeometry, new THREE.MeshBasicMaterial({ color: pin.color }));
+      const mesh = new THREE.Mesh(this.pinGeometry, this.overlayMaterial("pin", pin.color));
       this.surfacePoint(view, pin.at, mesh.position);
       mesh.scale.setScalar((pin.scale ?? 0.012) * view.diagonal);
       view.overlays.add(mesh);
@@ -294,7 +317,7 @@ export class Viewer {
     for (const line of lines) {
       const points = line.points.map((at) => this.surfacePoint(view, at, new THREE.Vector3()));
       const geometry = new THREE.BufferGeometry().setFromPoints(points);
-      const material = new THREE.LineBasicMaterial({ color: 0xff3b30 });
+      const material = this.overlayMaterial("line", 0xff3b30);
       view.overlays.add(line.closed ? new THREE.LineLoop(geometry, material) : new THREE.Line(geometry, material));
     }
     this.render();
