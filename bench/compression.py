@@ -126,6 +126,9 @@ def _bench_mesh(path: Path, n_samples: int) -> dict:
                 "tries": r.tries,
             }
         )
+    print(
+        f"[bench] {path.name} done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True
+    )
     return {
         "mesh": path.name,
         "faces": len(f),

@@ -62,6 +62,7 @@ MIN_QUANTISATION_RMS = 2e-5  # relative to the diagonal
 QUANTISATION_SHARE = 0.35  # of the wanted RMS given to quantisation (RMS displacement)
 MAX_TRIES = 6
 SEARCH_CAP = 10_000  # largest lattice triangle count the tolerance search tries
+SMALL_INPUT = 2_000  # inputs up to this many faces may keep all of them
 # Second pass: quadrics of dense vertices scaled by 1 + (error / rms)^4 (see :func:`_refine`);
 # on the mandible, calcaneus and vertebra (F = 400) it cut Hausdorff by 6-35 % at equal RMS.
 IMPORTANCE_POWER = 4.0
@@ -468,7 +469,10 @@ def convert_with_report(
     report("clean", 1.0)
     dense = DenseTarget.build(v, f, seed=seed)
     sharp = sharp_edges(v, f) if features else None
-    cap = min(max_faces or len(f), max(MIN_FACES, min(len(f) // 2, SEARCH_CAP)), len(f))
+    # Dense references get at most half their face count (a smooth surface cannot follow
+    # facets finer than that); small inputs such as control meshes may use all of it.
+    room = len(f) if len(f) <= SMALL_INPUT else max(len(f) // 2, SMALL_INPUT)
+    cap = min(max_faces or len(f), max(MIN_FACES, min(room, SEARCH_CAP)))
     if tolerance is None:
         start = min(int(max_faces or 0), len(f))
         cap = start

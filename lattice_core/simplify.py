@@ -34,7 +34,6 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
-from lattice_core.clean import clean_mesh
 from lattice_core.distance import check_triangles
 from lattice_core.topology import LatticeMeshError, _frozen, build_topology
 
@@ -276,10 +275,17 @@ def simplify(
 
 
 def _pre_reduce(v: np.ndarray, f: np.ndarray, intermediate_faces: int):
+    """fast-simplification down to about ``intermediate_faces``, keeping the input's topology.
+
+    Its result is accepted only if it is an oriented manifold with no more boundary edges than
+    the input (it can tear holes into closed surfaces or flip faces); the target grows on each
+    failure, and after four failures the input goes to the own collapse loop unreduced.
+    """
     if len(f) <= intermediate_faces:
         return v, f
     import fast_simplification
 
+    input_boundary = int(build_topology(f, len(v)).edge_boundary.sum())
     count = intermediate_faces
     for _ in range(4):
         rv, rf = fast_simplification.simplify(
@@ -287,12 +293,13 @@ def _pre_reduce(v: np.ndarray, f: np.ndarray, intermediate_faces: int):
         )
         rf = np.asarray(rf, dtype=np.int64)
         try:
-            build_topology(rf, len(rv))
-            return np.asarray(rv, dtype=np.float64), rf
+            reduced = build_topology(rf, len(rv))
         except LatticeMeshError:
-            count = min(len(f), int(count * 1.5))
-    cleaned = clean_mesh(rv, rf)
-    return np.asarray(cleaned.vertices, dtype=np.float64), np.asarray(cleaned.faces)
+            reduced = None
+        if reduced is not None and int(reduced.edge_boundary.sum()) <= input_boundary:
+            return np.asarray(rv, dtype=np.float64), rf
+        count = min(len(f), int(count * 1.5))
+    return v, f
 
 
 def _quality(tri: np.ndarray) -> np.ndarray:
