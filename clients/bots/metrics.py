@@ -1,0 +1,311 @@
+"""Measurements of a bot run: one host-wide monotonic clock, HDR-style histograms, CPU samplers.
+
+Every time stamp of a run (a bot's send, another bot's receive, a join, a resume) comes from
+:data:`CLOCK`, which reads ``CLOCK_MONOTONIC``: one clock for every process of the host, so a
+latency measured from a ``ct`` stamp sent by one bot process and received by another is exact up
+to the clock's resolution (bots and server must share the host).
+
+:class:`Histogram` buckets values log-linearly as HdrHistogram does: exact below 256 us, then
+128 sub-buckets per power of two, so every reported value is within 0.8 % of the true one, the
+memory is a few KB whatever the count, and histograms from several bots or processes merge by
+adding counts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SUB_BITS = 7
+_HALF = 1 << SUB_BITS  # sub-buckets per power of two above the exact range
+_EXACT = 2 * _HALF  # values below this many microseconds are counted exactly
+_MAX_US = 1 << 40  # ~12.7 days; larger values are clamped (and flagged by ``clamped``)
+PERCENTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p999", 99.9))
+
+
+class HostMonotonic:
+    """``time.monotonic()``: CLOCK_MONOTONIC, shared by every process on the host.
+
+    Satisfies :class:`session.clock.Clock`, so it is what bots give their SessionClient.
+    """
+
+    def now(self) -> float:
+        return time.monotonic()
+
+
+CLOCK = HostMonotonic()
+
+
+def bucket_index(us: int) -> int:
+    """The bucket of a value in whole microseconds (0 <= us < 2**40)."""
+    if us < _EXACT:
+        return us
+    shift = us.bit_length() - SUB_BITS - 1
+    return (shift + 1) * _HALF + (us >> shift) - _HALF
+
+
+def bucket_bounds(index: int) -> tuple[int, int]:
+    """The smallest and largest microsecond value counted in bucket ``index``."""
+    if index < _EXACT:
+        return index, index
+    shift = index // _HALF - 1
+    mantissa = index - shift * _HALF
+    return mantissa << shift, ((mantissa + 1) << shift) - 1
+
+
+N_BUCKETS = bucket_index(_MAX_US - 1) + 1
+
+
+class Histogram:
+    """Latency histogram in microseconds with HDR-style log-linear buckets; mergeable.
+
+    ``record(seconds)`` is O(1) and allocation free. Percentiles report the upper end of the
+    bucket that holds the requested rank (as HdrHistogram's ``valueAtPercentile``), capped by the
+    exact maximum, in milliseconds.
+    """
+
+    __slots__ = ("clamped", "count", "counts", "max_us", "min_us", "sum_us")
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(N_BUCKETS, dtype=np.int64)
+        self.count = 0
+        self.sum_us = 0
+        self.min_us: int | None = None
+        self.max_us = 0
+        self.clamped = 0
+
+    def record(self, seconds: float) -> None:
+        """Count one value in seconds; negatives count as 0 (below the clock's resolution)."""
+        us = int(seconds * 1e6 + 0.5) if seconds > 0 else 0
+        if us >= _MAX_US:
+            us = _MAX_US - 1
+            self.clamped += 1
+        self.counts[bucket_index(us)] += 1
+        self.count += 1
+        self.sum_us += us
+        if us > self.max_us:
+            self.max_us = us
+        if self.min_us is None or us < self.min_us:
+            self.min_us = us
+
+    def merge(self, other: Histogram) -> Histogram:
+        """Add another histogram's counts to this one; returns self."""
+        self.counts += other.counts
+        self.count += other.count
+        self.sum_us += other.sum_us
+        self.max_us = max(self.max_us, other.max_us)
+        if other.min_us is not None:
+            self.min_us = other.min_us if self.min_us is None else min(self.min_us, other.min_us)
+        self.clamped += other.clamped
+        return self
+
+    def percentile(self, q: float) -> float | None:
+        """The value in ms at or below which ``q`` percent of the values fall; None if empty."""
+        if not 0.0 <= q <= 100.0:
+            raise ValueError(f"q={q} is outside [0, 100]")
+        if self.count == 0:
+            return None
+        rank = max(1, math.ceil(q / 100.0 * self.count))
+        index = int(np.searchsorted(np.cumsum(self.counts), rank))
+        return min(bucket_bounds(index)[1], self.max_us) / 1e3
+
+    def summary(self) -> dict:
+        """``{count, p50, p90, p99, p999, max, min, mean}`` in ms (values None when empty)."""
+        out: dict = {"count": self.count}
+        if self.count:
+            cumulative = np.cumsum(self.counts)
+            for name, q in PERCENTILES:
+                rank = max(1, math.ceil(q / 100.0 * self.count))
+                index = int(np.searchsorted(cumulative, rank))
+                out[name] = round(min(bucket_bounds(index)[1], self.max_us) / 1e3, 3)
+        else:
+            out.update(dict.fromkeys(name for name, _ in PERCENTILES))
+        out["max"] = round(self.max_us / 1e3, 3) if self.count else None
+        out["min"] = round(self.min_us / 1e3, 3) if self.min_us is not None else None
+        out["mean"] = round(self.sum_us / self.count / 1e3, 3) if self.count else None
+        return out
+
+    def buckets(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower bound in ms, count) of every non-empty bucket, for plotting."""
+        nonzero = np.flatnonzero(self.counts)
+        lows = np.array([bucket_bounds(int(i))[0] for i in nonzero], dtype=np.float64) / 1e3
+        return lows, self.counts[nonzero].copy()
+
+    def to_dict(self) -> dict:
+        """A JSON/pickle-friendly form; :meth:`from_dict` restores it exactly."""
+        nonzero = np.flatnonzero(self.counts)
+        return {
+            "buckets": [[int(i), int(self.counts[i])] for i in nonzero],
+            "count": self.count,
+            "sum_us": self.sum_us,
+            "min_us": self.min_us,
+            "max_us": self.max_us,
+            "clamped": self.clamped,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Histogram:
+        hist = cls()
+        for index, count in data["buckets"]:
+            if not 0 <= index < N_BUCKETS or count < 0:
+                raise ValueError(f"bucket [{index}, {count}] is outside the histogram")
+            hist.counts[index] = count
+        hist.count = int(data["count"])
+        hist.sum_us = int(data["sum_us"])
+        hist.min_us = data["min_us"]
+        hist.max_us = int(data["max_us"])
+        hist.clamped = int(data["clamped"])
+        if int(hist.counts.sum()) != hist.count:
+            raise ValueError(f"count={hist.count} does not match the bucket total")
+        return hist
+
+
+class Recorder:
+    """The histograms, counters and error codes of one bot process; mergeable.
+
+    ``record(name, seconds)`` also records into ``name@phase`` while :attr:`phase` is set, so a
+    scenario can compare a metric before and during a disturbance in the same run.
+    """
+
+    def __init__(self) -> None:
+        self.histograms: dict[str, Histogram] = {}
+        self.counters: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+        self.phase: str | None = None
+
+    def histogram(self, name: str) -> Histogram:
+        hist = self.histograms.get(name)
+        if hist is None:
+            hist = self.histograms[name] = Histogram()
+        return hist
+
+    def record(self, name: str, seconds: float) -> None:
+        self.histogram(name).record(seconds)
+        if self.phase is not None:
+            self.histogram(f"{name}@{self.phase}").record(seconds)
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.counters[name] += n
+
+    def error(self, code: str) -> None:
+        """Count an unexpected error (a refusal a well-behaved bot should never get)."""
+        self.errors[code] += 1
+
+    def merge(self, other: Recorder) -> Recorder:
+        for name, hist in other.histograms.items():
+            self.histogram(name).merge(hist)
+        self.counters.update(other.counters)
+        self.errors.update(other.errors)
+        return self
+
+    def to_dict(self) -> dict:
+        return {
+            "histograms": {k: h.to_dict() for k, h in self.histograms.items()},
+            "counters": dict(self.counters),
+            "errors": dict(self.errors),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Recorder:
+        rec = cls()
+        rec.histograms = {k: Histogram.from_dict(v) for k, v in data["histograms"].items()}
+        rec.counters.update(data["counters"])
+        rec.errors.update(data["errors"])
+        return rec
+
+
+# -- CPU --------------------------------------------------------------------------------------
+
+_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a local process from ``/proc/<pid>/stat`` (None if gone)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    # The command name (field 2) may contain spaces; fields after its closing ")" are fixed.
+    fields = text[text.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / _TICKS
+
+
+@dataclass(frozen=True, slots=True)
+class CpuSummary:
+    """CPU use of one or more processes over a run, in percent of one core."""
+
+    seconds: float  # CPU seconds used
+    wall: float  # wall seconds observed
+    mean: float  # 100 * seconds / wall
+    peak: float  # the busiest sampling interval
+    over_90_s: float  # wall seconds spent in intervals above 90 %
+
+    def to_dict(self) -> dict:
+        return {
+            "cpu_s": round(self.seconds, 3),
+            "wall_s": round(self.wall, 3),
+            "mean_pct": round(self.mean, 1),
+            "peak_pct": round(self.peak, 1),
+            "over_90_s": round(self.over_90_s, 1),
+        }
+
+
+class CpuSampler:
+    """Samples the summed CPU time of some local processes; call :meth:`sample` periodically.
+
+    Args:
+        pids: processes to watch (e.g. the server, or this bot process and its workers).
+    """
+
+    def __init__(self, pids: Iterable[int]) -> None:
+        self.pids = tuple(pids)
+        self.samples: list[tuple[float, float]] = []
+
+    def _total(self) -> float | None:
+        total = 0.0
+        for pid in self.pids:
+            value = process_cpu_seconds(pid)
+            if value is None:
+                return None
+            total += value
+        return total
+
+    def sample(self) -> float | None:
+        """Take a sample; returns the CPU percentage since the previous one (None at first)."""
+        cpu = self._total()
+        if cpu is None:
+            return None
+        now = CLOCK.now()
+        self.samples.append((now, cpu))
+        if len(self.samples) < 2:
+            return None
+        (t0, c0), (t1, c1) = self.samples[-2], self.samples[-1]
+        return 100.0 * (c1 - c0) / (t1 - t0) if t1 > t0 else None
+
+    def summary(self, since: float | None = None, until: float | None = None) -> CpuSummary | None:
+        """Totals over the samples taken in [since, until] on CLOCK (None with fewer than two)."""
+        lo = -math.inf if since is None else since
+        hi = math.inf if until is None else until
+        window = [s for s in self.samples if lo <= s[0] <= hi]
+        if len(window) < 2:
+            return None
+        times = np.array([s[0] for s in window])
+        cpu = np.array([s[1] for s in window])
+        dt = np.diff(times)
+        pct = 100.0 * np.diff(cpu) / np.where(dt > 0, dt, np.inf)
+        wall = float(times[-1] - times[0])
+        seconds = float(cpu[-1] - cpu[0])
+        return CpuSummary(
+            seconds=seconds,
+            wall=wall,
+            mean=100.0 * seconds / wall if wall > 0 else 0.0,
+            peak=float(pct.max()),
+            over_90_s=float(dt[pct > 90.0].sum()),
+        )

@@ -1,0 +1,339 @@
+"""The scenario library. A scenario is a short async function of one :class:`SessionRun`.
+
+It joins its bots, calls ``run.begin()`` (every session of the run starts its load together),
+starts behaviours with ``run.spawn`` and returns at the end of the load phase. The runner then
+stops the behaviours, waits for the acks, checks every bot's scene hash against the server's and
+collects the measurements. Register a new scenario in :data:`SCENARIOS`.
+
+Behaviours (each a loop, cancelled when the load phase ends):
+- presenter: starts the jaw animation (``playback.play``, looping) and drags node ``n0``;
+- dragger: ``drag`` frames at ``drag_hz`` on its own node, and every :data:`GESTURE` frames
+  the drag ends with a durable ``node.transform`` (the final pose), as a real client does;
+- annotator (editors): every ``editor_period`` s on average one durable op: add, edit or remove
+  one of its own annotations (at most :data:`KEEP_ANNOTATIONS` alive), or a chat message;
+- sculptor: ``lattice.move`` of ``sculpt_vertices`` control vertices at ``sculpt_hz``;
+- viewers only watch. The slow reader sends a pointer every second, as a participant does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import deque
+from collections.abc import Awaitable, Callable
+
+from clients.bots.abuse import run_probes
+from clients.bots.bot import Bot, SessionRun
+from clients.bots.metrics import CLOCK
+from clients.bots.throttle import ThrottledProxy
+
+GESTURE = 60  # drag frames per gesture (2 s at 30 Hz); each gesture ends with one durable op
+KEEP_ANNOTATIONS = 4  # per editor, far below the scene's cap
+JAW_TRACK = "jaw"
+
+Scenario = Callable[[SessionRun], Awaitable[None]]
+
+
+def node_ids(count: int) -> list[str]:
+    """The node ids the run's setup creates in every session (one per dragging bot)."""
+    return [f"n{i}" for i in range(max(1, count))]
+
+
+def setup_ops(sha: str, draggers: int) -> list[dict]:
+    """The ops that build a run's scene: one node per dragging bot (model ``sha``) and the jaw
+    track on ``n0`` (the animation the presenter plays)."""
+    from session.demo import jaw_track
+
+    times, poses = jaw_track()
+    nodes = node_ids(draggers)
+    ops: list[dict] = [{"type": "node.add", "node": n, "model": sha, "name": n} for n in nodes]
+    ops.append(
+        {"type": "track.add", "track": JAW_TRACK, "node": nodes[0], "times": times, "poses": poses}
+    )
+    return ops
+
+
+def conference_roles(run: SessionRun) -> list[str]:
+    """Bot 0 presents; the next ``max(editors, draggers - 1, sculptors)`` are editors; the rest
+    view."""
+    o = run.options
+    n = run.size
+    editors = min(max(0, n - 1), max(o.editors, o.draggers - 1, o.sculptors))
+    return (["presenter"] if n else []) + ["editor"] * editors + ["viewer"] * (n - 1 - editors)
+
+
+def _pose(k: int, phase: float) -> list[float]:
+    """A rigid transform that sweeps a slow circle: rotation about z plus a translation."""
+    a = phase + 0.02 * k
+    c, s = math.cos(a), math.sin(a)
+    return [
+        c,
+        -s,
+        0.0,
+        20.0 * c,
+        s,
+        c,
+        0.0,
+        20.0 * s,
+        0.0,
+        0.0,
+        1.0,
+        2.0 * math.sin(3 * a),
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    ]
+
+
+async def drag(bot: Bot, node: str, hz: float) -> None:
+    """Drag ``node`` at ``hz`` frames/s; late frames are skipped, never sent in a burst."""
+    period = 1.0 / hz
+    phase = bot.rng.uniform(0, 2 * math.pi)
+    due = CLOCK.now() + bot.rng.uniform(0, period)  # draggers are not in lock-step
+    k = 0
+    while True:
+        delay = due - CLOCK.now()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        elif delay < -period:
+            missed = int(-delay / period)
+            bot.metrics.count("drag_frames_late", missed)
+            due += missed * period
+        due += period
+        k += 1
+        pose = _pose(k, phase)
+        end = k % GESTURE == 0
+        bot.send_ephemeral("drag", node=node, transform=pose, end=end)
+        if end:
+            bot.send_op({"type": "node.transform", "node": node, "transform": pose})
+
+
+async def present(bot: Bot, node: str, hz: float, *, drags: bool) -> None:
+    bot.send_op({"type": "playback.play", "loop": True})
+    if drags:
+        await drag(bot, node, hz)
+
+
+def _patches(bot: Bot, node: str) -> int:
+    scene = bot.client.scene
+    return scene.models[scene.nodes[node].model].n_patches
+
+
+async def annotate(bot: Bot, nodes: list[str], period: float) -> None:
+    """Durable ops at ``period`` s on average: annotations (own only) and chat."""
+    mine: deque[str] = deque()
+    k = 0
+    while True:
+        await asyncio.sleep(bot.rng.uniform(0.5, 1.5) * period)
+        k += 1
+        r = bot.rng.random()
+        node = bot.rng.choice(nodes)
+        anchor = [node, bot.rng.randrange(_patches(bot, node)), bot.rng.random(), bot.rng.random()]
+        if r < 0.3:
+            op = {"type": "chat.post", "text": f"bot {bot.index}: message {k}"}
+        elif mine and (len(mine) >= KEEP_ANNOTATIONS or r < 0.45):
+            op = {"type": "annotation.remove", "annotation": mine.popleft()}
+        elif mine and r < 0.6:
+            op = {"type": "annotation.edit", "annotation": mine[-1], "text": f"edited {k}"}
+        else:
+            ann = f"a.{bot.client.client_id}.{k}"
+            mine.append(ann)
+            op = {"type": "annotation.add", "annotation": ann, "anchor": anchor, "text": f"n{k}"}
+        bot.send_op(op)
+
+
+async def sculpt(bot: Bot, node: str, hz: float, count: int) -> None:
+    """Large lattice edits: ``count`` control vertices of ``node`` moved ``hz`` times a second."""
+    scene = bot.client.scene
+    n_vertices = scene.models[scene.nodes[node].model].n_vertices
+    count = min(count, n_vertices)
+    while True:
+        await asyncio.sleep(1.0 / hz)
+        indices = sorted(bot.rng.sample(range(n_vertices), count))
+        positions = [[bot.rng.uniform(-50, 50) for _ in range(3)] for _ in indices]
+        bot.send_op(
+            {"type": "lattice.move", "node": node, "indices": indices, "positions": positions}
+        )
+
+
+async def point(bot: Bot, node: str, period: float = 1.0) -> None:
+    """A pointer on the surface every ``period`` s."""
+    while True:
+        await asyncio.sleep(period)
+        anchor = [node, bot.rng.randrange(_patches(bot, node)), bot.rng.random(), bot.rng.random()]
+        bot.send_ephemeral("pointer", anchor=anchor)
+
+
+def start_conference(run: SessionRun, bots: list[Bot]) -> None:
+    """Start the conference behaviours of bots joined with :func:`conference_roles`."""
+    o = run.options
+    nodes = node_ids(o.draggers)
+    editors = [b for b in bots if b.role == "editor"]
+    sculptors = editors[len(editors) - o.sculptors :] if o.sculptors else []
+    for bot in bots:
+        if bot.role == "presenter":
+            run.spawn(present(bot, nodes[0], o.drag_hz, drags=o.draggers >= 1))
+        elif bot.role == "editor":
+            if bot in sculptors:
+                run.spawn(sculpt(bot, nodes[0], o.sculpt_hz, o.sculpt_vertices))
+                continue
+            if bot.index < o.draggers:
+                run.spawn(drag(bot, nodes[bot.index], o.drag_hz))
+            run.spawn(annotate(bot, nodes, o.editor_period))
+
+
+# -- scenarios --------------------------------------------------------------------------------
+
+
+async def conference(run: SessionRun) -> None:
+    """One presenter drags a node at 30 Hz and plays the jaw animation; a few editors annotate
+    and chat; the rest view. Joins are staggered (``join_concurrency`` at a time)."""
+    bots = await run.join_all(conference_roles(run))
+    await run.begin()
+    start_conference(run, bots)
+    await run.end()
+
+
+async def join_storm(run: SessionRun) -> None:
+    """Every bot joins at the same moment; then the conference runs."""
+    bots = await run.join_all(conference_roles(run), concurrency=0)
+    await run.begin()
+    start_conference(run, bots)
+    await run.end()
+
+
+async def reconnect_storm(run: SessionRun) -> None:
+    """The conference runs; at ``storm_at`` every connection of the run is cut at once and
+    every bot resumes (from its epoch and seq, resending unacked ops)."""
+    bots = await run.join_all(conference_roles(run))
+    await run.begin()
+    start_conference(run, bots)
+    await run.until(run.options.storm_at)
+    before = [b.client.statistics() for b in bots]
+    cut_at = CLOCK.now()
+
+    async def cut_and_resume(bot: Bot) -> bool:
+        await bot.cut()
+        return await bot.wait_resumed(cut_at, timeout=max(30.0, run.duration))
+
+    resumed = await asyncio.gather(*(cut_and_resume(b) for b in bots))
+    after = [b.client.statistics() for b in bots]
+    run.report["storm"] = {
+        "bots": len(bots),
+        "resumed": sum(resumed),
+        "resume_mode": sum(a.resumes > b.resumes for a, b in zip(after, before, strict=True)),
+        "snapshot_fallback": sum(
+            a.snapshots > b.snapshots for a, b in zip(after, before, strict=True)
+        ),
+    }
+    await run.end()
+
+
+async def slow_reader(run: SessionRun) -> None:
+    """The conference with a sculptor (a stream of large lattice edits) and, in session 0, one
+    more viewer whose link reads only ``slow_rate`` B/s from ``slow_at`` (half way) through
+    the load phase (``clients`` counts it). Fan-out is recorded per phase (``@before``,
+    ``@during``) so that the others' latency with and without the slow reader compare within
+    one run. The server's statistics of the slow connection are sampled every second: its send
+    queue, and the bytes it has written that the link has not taken yet (transport and kernel
+    socket buffers). At the end the link recovers and the slow reader must converge."""
+    o = run.options
+    slow_here = run.index == 0 and run.size >= 2
+    roles = conference_roles(run)
+    bots = await run.join_all(roles[:-1] if slow_here else roles)
+    slow: Bot | None = None
+    proxy: ThrottledProxy | None = None
+    if slow_here:
+        host, port = _host_port(run.url)
+        proxy = ThrottledProxy(host, port)
+        await proxy.start()
+        run.closers.append(proxy.close)
+        slow = await run.join(len(bots), "viewer", url=proxy.url, fanout="slow_fanout")
+    await run.begin()
+    start_conference(run, bots)
+    if run.index == 0:
+        run.metrics.phase = "before"
+    info: dict = {}
+    if slow is not None and proxy is not None:
+        info["client"] = slow.client.client_id
+        run.report["slow_reader"] = info
+        run.spawn(point(slow, node_ids(o.draggers)[0]))
+        run.spawn(_watch_connection(run, slow.client.client_id, proxy, info))
+    await run.until(o.slow_at)
+    if proxy is not None:
+        proxy.rate = o.slow_rate
+    if run.index == 0:
+        run.metrics.phase = "during"
+    await run.end()
+    if run.index == 0:
+        run.metrics.phase = None
+    if proxy is not None:
+        info["bytes_down_throttled"] = proxy.bytes_down
+        proxy.rate = None  # the link recovers; the runner then checks that it converges
+
+
+async def _watch_connection(run: SessionRun, client: str, proxy: ThrottledProxy, info: dict):
+    """Sample the server's statistics of one connection every second into ``info``."""
+    info.update(queue_peak=0, in_flight_peak=0, memory_peak=0, resyncs=0, samples=0)
+    while True:
+        await asyncio.sleep(1.0)
+        stats = await run.server_stats()
+        if stats is None:
+            return
+        conn = next((c for c in stats["connections"] if c["client"] == client), None)
+        if conn is None:
+            continue
+        info["send_queue_limit"] = stats["limits"]["send_queue_bytes"]
+        info["samples"] += 1
+        info["queue_peak"] = max(info["queue_peak"], conn["peak_queued_bytes"])
+        # Sent by the server's writer but not yet read through the link: transport and kernel
+        # socket buffers, memory the slow client costs outside the server's own queue.
+        in_flight = conn["bytes_out"] - proxy.largest_down
+        info["in_flight_peak"] = max(info["in_flight_peak"], in_flight)
+        info["memory_peak"] = max(info["memory_peak"], in_flight + conn["queued_bytes"])
+        info["resyncs"] = conn["resyncs"]
+
+
+async def abuse(run: SessionRun) -> None:
+    """The conference, while one client (in session 0) sends oversized, malformed and
+    too-fast frames; each probe must get the answer docs/protocol.md promises. The others'
+    latency is recorded per phase (``@before``, ``@probing``, ``@after``) to show what the
+    abuse costs them."""
+    bots = await run.join_all(conference_roles(run))
+    await run.begin()
+    start_conference(run, bots)
+    if run.index == 0:
+        run.metrics.phase = "before"
+        await run.until(0.2)
+        token = await run.minter.token(run.session, "viewer", "abuser", "abuser")
+        run.metrics.phase = "probing"
+        try:
+            run.report["abuse"] = await run_probes(run.url, token)
+        finally:
+            run.metrics.phase = "after"
+    await run.end()
+    if run.index == 0:
+        run.metrics.phase = None
+
+
+def _host_port(url: str) -> tuple[str, int]:
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    if parts.hostname is None or parts.port is None:
+        raise ValueError(f"url={url!r} needs an explicit host and port")
+    return parts.hostname, parts.port
+
+
+# Option defaults that differ per scenario (the slow reader needs a stream it cannot keep up
+# with); an explicit option always wins.
+SCENARIO_DEFAULTS: dict[str, dict] = {"slow-reader": {"sculptors": 1, "sculpt_hz": 20.0}}
+
+SCENARIOS: dict[str, Scenario] = {
+    "conference": conference,
+    "join-storm": join_storm,
+    "reconnect-storm": reconnect_storm,
+    "slow-reader": slow_reader,
+    "abuse": abuse,
+}
