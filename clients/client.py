@@ -601,6 +601,13 @@ class SessionClient:
                     self._changed.clear()
                     await self._changed.wait()
                     continue
+                if self._task is not None and self._task.done():
+                    raise ClientRejected("disconnected", "the connection was lost", None)
+                if self._synced.is_set():
+                    # The socket closed but the reader has not noticed yet: let it run, so that
+                    # it clears the flag, instead of spinning on an event that is still set.
+                    await asyncio.sleep(0)
+                    continue
                 await self._synced.wait()
                 if self.error is not None:
                     raise self.error

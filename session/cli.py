@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import logging
 import signal
 import sys
@@ -70,6 +71,10 @@ async def _serve(args: argparse.Namespace) -> int:
             f"viewer:    {running.server.link(signer.mint(session, 'viewer', name='Viewer'))}",
             flush=True,
         )
+    # Everything allocated so far (modules, the demo's models) lives as long as the server: keep
+    # it out of the collector's scans, which otherwise stall the event loop (bench/load.py saw
+    # 89 ms pauses with 1,000 clients).
+    gc.freeze()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -317,3 +317,14 @@ async def test_viewer_screenshot(tmp_path, demo_lat):
         await host.close()
     finally:
         await running.stop()
+
+
+@pytest.mark.asyncio
+async def test_wait_synced_fails_fast_once_a_non_reconnecting_client_lost_its_server(tmp_path):
+    running = await serve(tmp_path / "data")
+    client = SessionClient(running.url, running.server.signer.mint("s1", "viewer"), reconnect=False)
+    await client.connect()
+    await running.stop()
+    with pytest.raises(ClientRejected, match="disconnected"):
+        await client.wait_synced(timeout=5)
+    await client.close()
