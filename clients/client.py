@@ -97,6 +97,7 @@ class ClientStatistics:
     reconnects: int
     resumes: int
     gaps: int
+    divergences: int
     frames_in: int
     bytes_in: int
     eph_received: int
@@ -216,6 +217,7 @@ class SessionClient:
                 "reconnects",
                 "resumes",
                 "gaps",
+                "divergences",
                 "frames_in",
                 "bytes_in",
                 "eph_received",
@@ -486,7 +488,16 @@ class SessionClient:
                 self._stats["gaps"] += 1
                 self._request_resync()
                 return
-            self._took_op(record, apply(self.scene, record))
+            try:
+                scene = apply(self.scene, record)
+            except OpRejected as exc:
+                # The server applied this record, so the mirror has diverged from it: never
+                # keep a diverged mirror (nor die), count it and take a fresh snapshot.
+                log.warning("record %d does not apply to the mirror (%s); resyncing", seq, exc)
+                self._stats["divergences"] += 1
+                self._request_resync()
+                return
+            self._took_op(record, scene)
         self._check_synced()
 
     def _took_op(self, record: dict, scene: Scene) -> None:
@@ -698,6 +709,7 @@ class SessionClient:
             reconnects=s["reconnects"],
             resumes=s["resumes"],
             gaps=s["gaps"],
+            divergences=s["divergences"],
             frames_in=s["frames_in"],
             bytes_in=s["bytes_in"],
             eph_received=s["eph_received"],

@@ -328,3 +328,21 @@ async def test_wait_synced_fails_fast_once_a_non_reconnecting_client_lost_its_se
     with pytest.raises(ClientRejected, match="disconnected"):
         await client.wait_synced(timeout=5)
     await client.close()
+
+
+@pytest.mark.asyncio
+async def test_a_record_the_mirror_cannot_apply_triggers_a_resync_not_a_crash(tmp_path):
+    running = await serve(tmp_path / "data")
+    client = SessionClient(running.url, running.server.signer.mint("s1", "viewer"))
+    try:
+        await client.connect()
+        before = client.scene
+        bogus = {"seq": client.seq + 1, "type": "node.remove", "node": "nope", "by": "x", "st": 0.0}
+        client._apply_ops([bogus])
+        assert client.statistics().divergences == 1
+        assert client.scene is before  # nothing half-applied
+        await client.wait_synced(timeout=5)  # the fresh snapshot arrived
+        assert client.connected and client.error is None
+    finally:
+        await client.close()
+        await running.stop()
