@@ -308,8 +308,12 @@ async def abuse(run: SessionRun) -> None:
         await run.until(0.2)
         token = await run.minter.token(run.session, "viewer", "abuser", "abuser")
         run.metrics.phase = "probing"
+        started = CLOCK.now()
         try:
             run.report["abuse"] = await run_probes(run.url, token)
+            # Keep the phase open long enough for the others' drags to be measured in it,
+            # however fast the probes were answered.
+            await asyncio.sleep(max(0.0, MIN_PROBING_S - (CLOCK.now() - started)))
         finally:
             run.metrics.phase = "after"
     await run.end()
@@ -325,6 +329,9 @@ def _host_port(url: str) -> tuple[str, int]:
         raise ValueError(f"url={url!r} needs an explicit host and port")
     return parts.hostname, parts.port
 
+
+#: Shortest time the abuse scenario's ``@probing`` phase stays open (s).
+MIN_PROBING_S = 0.5
 
 # Option defaults that differ per scenario (the slow reader needs a stream it cannot keep up
 # with); an explicit option always wins.
