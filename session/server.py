@@ -535,15 +535,7 @@ async def _get_model(request: web.Request) -> web.StreamResponse:
     except AuthError as exc:
         return _auth_error(exc)
     sha = request.match_info["sha"]
-    path = server.models.path(sha)
-    if path is None:
-        return _json_error(404, "not_found", f"model {sha} is not stored here")
-    etag = f'"{sha}"'
-    headers = {"ETag": etag, "Cache-Control": _IMMUTABLE}
-    if etag in request.headers.get("If-None-Match", ""):
-        return web.Response(status=304, headers=headers)
-    data = await asyncio.to_thread(path.read_bytes)
-    return web.Response(body=data, content_type="application/octet-stream", headers=headers)
+    return await _immutable_blob(request, sha, server.models.path(sha), "model")
 
 
 async def _get_model_info(request: web.Request) -> web.Response:
@@ -713,8 +705,15 @@ async def _get_replay(request: web.Request) -> web.StreamResponse:
 
     sha = request.match_info["sha"]
     path = replay_path(server.data_dir, sha) if is_sha256(sha) else None
+    return await _immutable_blob(request, sha, path, "recording")
+
+
+async def _immutable_blob(
+    request: web.Request, sha: str, path: Path | None, what: str
+) -> web.StreamResponse:
+    """Serve content-addressed bytes: immutable, ETag = sha256, 304 when the client has them."""
     if path is None or not path.is_file():
-        return _json_error(404, "not_found", f"recording {sha} is not stored here")
+        return _json_error(404, "not_found", f"{what} {sha} is not stored here")
     etag = f'"{sha}"'
     headers = {"ETag": etag, "Cache-Control": _IMMUTABLE}
     if etag in request.headers.get("If-None-Match", ""):

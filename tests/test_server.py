@@ -246,6 +246,27 @@ EPHEMERAL = {
 }
 
 
+async def settled_state(client: SessionClient, attempts: int = 50) -> dict:
+    """The server's state once it is quiet and the client's mirror is at its committed seq.
+
+    Ops the server makes itself (a participant leaving after a close) can land between asking
+    for the state and comparing it, so ask until two answers agree and the mirror caught up.
+    """
+    previous = None
+    for _ in range(attempts):
+        state = await client.server_state()
+        await client.wait_seq(state["seq"], timeout=5)
+        same = previous is not None and (previous["seq"], previous["hash"]) == (
+            state["seq"],
+            state["hash"],
+        )
+        if same and client.seq == state["seq"]:
+            return state
+        previous = state
+        await asyncio.sleep(0.05)
+    raise AssertionError(f"mirror at seq {client.seq} never settled on the server's {state}")
+
+
 @pytest.mark.asyncio
 async def test_permission_matrix(running, demo_lat):
     sha = await upload(running, demo_lat)
@@ -305,7 +326,7 @@ async def test_permission_matrix(running, demo_lat):
         assert admin.presence[(client.participant, "pointer", None)]["ct"] == 1.25
         await client.close()
         await victim.close()
-    state = await admin.server_state()
+    state = await settled_state(admin)
     assert state["hash"] == admin.scene_hash()
     await admin.close()
 
@@ -789,7 +810,7 @@ async def test_sessions_over_http(running, http):
     client = SessionClient(minted["link"])
     await client.connect()
     assert client.role == "editor" and client.session == "s2"
-    state = await client.server_state()
+    state = await settled_state(client)
     assert state["hash"] == client.scene_hash() and client.participant in state["online"]
     await client.close()
 
@@ -876,7 +897,7 @@ async def test_sigkill_during_burst_keeps_every_acked_op(tmp_path):
         viewer = SessionClient(url, signer.mint("s1", "viewer"))
         await viewer.connect()
         assert viewer.scene.chat_total >= len(snapshot_of_acks)
-        state = await viewer.server_state()
+        state = await settled_state(viewer)
         assert state["hash"] == viewer.scene_hash()
         await viewer.close()
     finally:
