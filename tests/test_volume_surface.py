@@ -185,3 +185,27 @@ def test_check_closed_sees_holes_and_flips():
     flipped = box.faces.copy()
     flipped[0] = flipped[0, ::-1]
     assert not check_closed(box.vertices, flipped)["closed"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("surface", "options"),
+    [
+        ("skin", {"threshold": SKIN_LEVEL, "fill_cavities": True}),
+        ("mandible", {"threshold": BONE_LEVEL, "seed": (0.0, -65.0, -55.0)}),
+    ],
+    ids=["skin", "mandible"],
+)
+def test_reconstructed_lattice_surface_within_a_voxel_of_the_analytic_surface(
+    phantom, surface, options
+):
+    import lattice_core as lc
+    from lattice_core.volume.reconstruct import reconstruct
+
+    volume, geometry = phantom
+    mesh = reconstruct(volume, tolerance=0.001, **options)
+    assert not mesh.topology.edge_boundary.any()  # a closed lattice
+    tri = lc.round_mesh(mesh).tessellate(8)
+    d = distances(geometry, surface, tri.vertices)
+    assert d.max() <= VOXEL, f"max distance {d.max():.3f} mm"
+    assert np.sqrt((d**2).mean()) <= 0.5 * VOXEL
