@@ -408,6 +408,18 @@ def _auth_error(exc: AuthError) -> web.Response:
     return _json_error(401 if exc.code != "forbidden" else 403, exc.code, exc.message)
 
 
+def _refuse_unless_admin(request: web.Request, why: str) -> web.Response | None:
+    """The error response for a request without a valid admin token (403 says ``why``), or
+    None when it has one."""
+    try:
+        claims = _claims(request)
+    except AuthError as exc:
+        return _auth_error(exc)
+    if not claims.is_admin:
+        return _json_error(403, "forbidden", why)
+    return None
+
+
 async def _read_body(request: web.Request, limit: int) -> bytes:
     if request.content_length is not None and request.content_length > limit:
         raise web.HTTPRequestEntityTooLarge(max_size=limit, actual_size=request.content_length)
@@ -573,12 +585,10 @@ def _session_json(info: SessionInfo) -> dict:
 
 async def _post_session(request: web.Request) -> web.Response:
     server = request.app[SERVER_KEY]
-    try:
-        claims = _claims(request)
-    except AuthError as exc:
-        return _auth_error(exc)
-    if not claims.is_admin:
-        return _json_error(403, "forbidden", "creating sessions needs an admin token")
+    if (
+        refusal := _refuse_unless_admin(request, "creating sessions needs an admin token")
+    ) is not None:
+        return refusal
     body = await _json_body(request)
     if body is None:
         return _json_error(400, "wrong_type", "body must be a JSON object")
@@ -594,12 +604,10 @@ async def _post_session(request: web.Request) -> web.Response:
 
 async def _list_sessions(request: web.Request) -> web.Response:
     server = request.app[SERVER_KEY]
-    try:
-        claims = _claims(request)
-    except AuthError as exc:
-        return _auth_error(exc)
-    if not claims.is_admin:
-        return _json_error(403, "forbidden", "listing sessions needs an admin token")
+    if (
+        refusal := _refuse_unless_admin(request, "listing sessions needs an admin token")
+    ) is not None:
+        return refusal
     return web.json_response([_session_json(i) for i in await server.store.list_sessions()])
 
 
@@ -666,12 +674,10 @@ async def _post_token(request: web.Request) -> web.Response:
 
 async def _post_replay(request: web.Request) -> web.Response:
     server = request.app[SERVER_KEY]
-    try:
-        claims = _claims(request)
-    except AuthError as exc:
-        return _auth_error(exc)
-    if not claims.is_admin:
-        return _json_error(403, "forbidden", "opening a replay session needs an admin token")
+    if (
+        refusal := _refuse_unless_admin(request, "opening a replay session needs an admin token")
+    ) is not None:
+        return refusal
     from replay.format import RecordingError
     from replay.live import open_replay
 
@@ -731,12 +737,10 @@ async def _stats(request: web.Request) -> web.Response:
     """Statistics for load tools: the pid (to read the process's CPU from /proc on the same
     host), this process's CPU seconds, and every room's and connection's statistics()."""
     server = request.app[SERVER_KEY]
-    try:
-        claims = _claims(request)
-    except AuthError as exc:
-        return _auth_error(exc)
-    if not claims.is_admin:
-        return _json_error(403, "forbidden", "server statistics need an admin token")
+    if (
+        refusal := _refuse_unless_admin(request, "server statistics need an admin token")
+    ) is not None:
+        return refusal
     return web.json_response(
         {
             "pid": os.getpid(),
