@@ -187,15 +187,14 @@ def _check_edge_weights(weights: EdgeWeights, topology: Topology) -> np.ndarray:
 
 def _check_degenerate_faces(vertices: np.ndarray, topology: Topology) -> None:
     """Reject faces whose vector area vanishes (collinear or coincident corners)."""
+    # Half-edges are numbered in face order (CSR), so per-face sums are segment reductions.
+    starts = topology.offsets[:-1]
     anchor = vertices[topology.indices[topology.offsets[topology.he_face]]]
     src = vertices[topology.he_src] - anchor
     dst = vertices[topology.he_dst] - anchor
-    area2 = np.zeros((topology.n_faces, 3))
-    np.add.at(area2, topology.he_face, np.cross(src, dst))
-    area = np.linalg.norm(area2, axis=1)
-    edge_len = np.linalg.norm(dst - src, axis=1)
-    longest = np.zeros(topology.n_faces)
-    np.maximum.at(longest, topology.he_face, edge_len)
+    area = np.linalg.norm(np.add.reduceat(np.cross(src, dst), starts, axis=0), axis=1)
+    edge = dst - src
+    longest = np.sqrt(np.maximum.reduceat(np.einsum("hd,hd->h", edge, edge), starts))
     bad = np.flatnonzero(area <= 1e-12 * np.maximum(longest, 1e-300) ** 2)
     if len(bad):
         face = topology.indices[topology.offsets[bad[0]] : topology.offsets[bad[0] + 1]]

@@ -26,15 +26,18 @@ _stencils_lock = threading.Lock()
 class _CachedStencil:
     stencil: RoundingStencil
     plans: dict[int, TessellationPlan] = field(default_factory=dict)
+    controls: dict[str, sp.csr_matrix] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    @cached_property
-    def control_by_slot(self) -> sp.csr_matrix:
-        """The control stencil with rows reordered slot-major (row k P + p), so that each
-        coordinate's control points come out as a contiguous (20, P) block."""
-        P = self.stencil.n_patches
-        order = (np.arange(P)[None, :] * 20 + np.arange(20)[:, None]).ravel()
-        return self.stencil.control[order].tocsr()
+    def control_as(self, dtype: np.dtype) -> sp.csr_matrix:
+        """The control stencil in ``dtype`` (float64 as built; others converted once)."""
+        if dtype == self.stencil.control.dtype:
+            return self.stencil.control
+        with self.lock:
+            converted = self.controls.get(dtype.str)
+            if converted is None:
+                converted = self.controls[dtype.str] = self.stencil.control.astype(dtype)
+            return converted
 
     def plan(self, n: int) -> TessellationPlan:
         with self.lock:
@@ -135,16 +138,23 @@ class LatticeSurface:
     def patch_lattice_face(self) -> np.ndarray:
         return self.stencil.patch_lattice_face
 
-    @cached_property
-    def _control_by_coordinate(self) -> np.ndarray:
-        """(3, 20, P): control points, one contiguous (slot, patch) block per coordinate."""
-        flat = self._cached.control_by_slot @ self.mesh.vertices
-        return np.ascontiguousarray(flat.T).reshape(3, 20, self.n_patches)
+    def _control_by_patch(self, dtype: np.dtype) -> np.ndarray:
+        """(3, P, 20): control points, one contiguous (patch, slot) block per coordinate.
+
+        Single precision multiplies the stencil in single precision: half the memory traffic,
+        the same ~1e-7 relative error as rounding the double result.
+        """
+        cache = self.__dict__.setdefault("_controls_by_dtype", {})
+        if dtype.str not in cache:
+            stencil = self._cached.control_as(dtype)
+            flat = stencil @ self.mesh.vertices.astype(dtype, copy=False)
+            cache[dtype.str] = np.ascontiguousarray(flat.T).reshape(3, self.n_patches, 20)
+        return cache[dtype.str]
 
     @cached_property
     def control_points(self) -> np.ndarray:
         """(P, 20, 3) Gregory control points of every sub-patch."""
-        return self._control_by_coordinate.transpose(2, 1, 0)
+        return self._control_by_patch(np.dtype(np.float64)).transpose(1, 2, 0)
 
     @cached_property
     def vertex_points(self) -> np.ndarray:
@@ -175,33 +185,62 @@ class LatticeSurface:
         and the offset rule where du x dv vanishes.
         """
         plan = self.plan(n)
-        # One (3 samples, 20) x (20, P) product per coordinate: rows are value, d/du, d/dv.
-        # Coordinates stay separate contiguous arrays until the end (cross products and norms on
-        # 1-D arrays are several times faster than on (N, 3) rows).
-        basis = plan.basis_as(dtype)
-        blocks = self._control_by_coordinate.astype(dtype, copy=False)
-        grids = np.stack([basis @ block for block in blocks])
-        values = np.take(grids.reshape(9, -1), plan.home_flat, axis=1)
-        px, ux, vx, py, uy, vy, pz, uz, vz = values
+        dtype = np.dtype(dtype)
+        rim_basis, inner_basis = plan.bases_as(dtype)
+        control = self._control_by_patch(dtype)
+        P = self.n_patches
+        floor = _FRAME_FLOOR * self.mesh.diagonal
+        # Below this |du x dv|^2 against the frame's size^4, the normal is round-off: a
+        # degenerate frame (single precision leaves directions up to ~1e-4 of it).
+        threshold = 1e-16 if dtype == np.float64 else 1e-7
+        points = np.empty((len(plan.weld), 3), dtype=dtype)
+        normals = np.empty_like(points)
+        usable = np.empty(len(plan.weld), dtype=bool)
+
+        # Rim: (3 samples, 20) x (20, P) per coordinate, sample-major, then gather the homes.
+        # Coordinates stay separate 1-D arrays (cross products and norms on them are several
+        # times faster than on (N, 3) rows).
+        rim = np.matmul(rim_basis, control.transpose(0, 2, 1))
+        px, ux, vx, py, uy, vy, pz, uz, vz = np.take(rim.reshape(9, -1), plan.rim_flat, axis=1)
         nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
         scale = np.sqrt(ux * ux + uy * uy + uz * uz) + np.sqrt(vx * vx + vy * vy + vz * vz)
         length2 = nx * nx + ny * ny + nz * nz
-        # Vanishing du x dv (relative to the frame's size) means a degenerate frame; single
-        # precision leaves round-off directions up to ~1e-4 of it.
-        threshold = 1e-16 if np.dtype(dtype) == np.float64 else 1e-7
-        floor = _FRAME_FLOOR * self.mesh.diagonal
-        usable = (length2 > threshold * scale**4) & (length2 > 0) & (scale > floor)
-        inverse = (1.0 / np.sqrt(np.where(usable, length2, 1.0))).astype(dtype, copy=False)
-        points = np.stack([px, py, pz], axis=1)
-        normals = np.stack([nx * inverse, ny * inverse, nz * inverse], axis=1)
-        if len(plan.corner_rows):
-            t1 = self.stencil.fourier_cos @ self.mesh.vertices
-            t2 = self.stencil.fourier_sin @ self.mesh.vertices
-            t1, t2 = t1[plan.corner_faces], t2[plan.corner_faces]
+        rim_usable = usable[: plan.n_rim]
+        np.greater(length2, threshold * scale**4, out=rim_usable)
+        rim_usable &= (length2 > 0) & (scale > floor)
+        inverse = 1.0 / np.sqrt(np.where(rim_usable, length2, 1.0))
+        for k, (p, m) in enumerate(((px, nx), (py, ny), (pz, nz))):
+            points[: plan.n_rim, k] = p
+            np.multiply(m, inverse, out=normals[: plan.n_rim, k])
+
+        # Inner block: patch-major products land in output order, with no gather. The frame
+        # test uses each patch's control-net extent instead of per-sample lengths.
+        # Squared diagonals of the corner net: for a square of side a both sum to 4 a^2, and
+        # (|du| + |dv|)^4 is about 16 a^4 = their square.
+        corners = control[:, :, _CORNER_SLOTS]
+        diagonals = np.square(corners[:, :, 0] - corners[:, :, 2]).sum(axis=0)
+        diagonals += np.square(corners[:, :, 1] - corners[:, :, 3]).sum(axis=0)
+        limit = np.where(diagonals > floor**2, threshold * diagonals**2, np.inf).astype(dtype)
+        _inner_block(
+            control,
+            inner_basis,
+            limit,
+            points[plan.n_rim :].reshape(P, -1, 3),
+            normals[plan.n_rim :].reshape(P, -1, 3),
+            usable[plan.n_rim :].reshape(P, -1),
+        )
+
+        # At a sub-patch corner du x dv is parallel to the exact M1-face normal (design note
+        # 2.3); where the frame is weak or degenerate there, take the exact normal instead.
+        weak = length2[plan.corner_rows] <= 1e-6 * scale[plan.corner_rows] ** 4
+        if weak.any():
+            rows, faces = plan.corner_rows[weak], plan.corner_faces[weak]
+            t1 = self.stencil.fourier_cos[faces] @ self.mesh.vertices
+            t2 = self.stencil.fourier_sin[faces] @ self.mesh.vertices
             exact = np.cross(t1, t2)
             good = _nondegenerate(exact, t1, t2, floor)
-            normals[plan.corner_rows[good]] = _unit(exact[good]).astype(dtype)
-            usable[plan.corner_rows[good]] = True
+            normals[rows[good]] = _unit(exact[good]).astype(dtype)
+            usable[rows[good]] = True
         bad = np.flatnonzero(~usable)
         if len(bad):
             u, v = gregory.grid(plan.n)
@@ -209,14 +248,20 @@ class LatticeSurface:
             normals[bad] = _unit(self._offset_normals(plan.home_patch[bad], u[s], v[s])).astype(
                 dtype
             )
-        if plan.weld_matrix is None:
+        if plan.rim_weld_matrix is None:
             vertices, welded = points, normals
         else:
+            # Only rim vertices merge; the inner block is copied across as it is.
+            rim_w = plan.n_rim_welded
             vertices = np.empty((plan.n_welded, 3), dtype=dtype)
-            vertices[plan.weld] = points
-            welded = _unit(
-                plan.weld_matrix @ normals, fallback=lambda: _area_normals(vertices, plan.faces)
-            ).astype(dtype, copy=False)
+            vertices[plan.weld[: plan.n_rim]] = points[: plan.n_rim]
+            vertices[rim_w:] = points[plan.n_rim :]
+            welded = np.empty_like(vertices)
+            welded[:rim_w] = _unit(
+                plan.rim_weld_matrix @ normals[: plan.n_rim],
+                fallback=lambda: _area_normals(vertices, plan.faces)[:rim_w],
+            )
+            welded[rim_w:] = normals[plan.n_rim :]
         return TriangleMesh(
             vertices=vertices,
             faces=plan.faces,
@@ -384,6 +429,58 @@ class LatticeSurface:
 #: degenerate whatever their direction: where both derivatives vanish exactly (a weight-0
 #: corner collapses a V-face to a point) round-off would otherwise pick the normal.
 _FRAME_FLOOR = 1e-9
+
+
+_INNER_CHUNK_SAMPLES = 16384
+# Slots of the corners b00, b30, b33, b03 (gregory.slot order).
+_CORNER_SLOTS = [gregory.slot(0, 0), gregory.slot(3, 0), gregory.slot(3, 3), gregory.slot(0, 3)]
+
+
+def _inner_block(
+    control: np.ndarray,
+    basis: np.ndarray,
+    limit: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray,
+    usable: np.ndarray,
+) -> None:
+    """Positions and unit normals of every patch's inner samples, written in place.
+
+    control (3, P, 20); basis (20, 3 K): values, d/du, d/dv at the K inner samples; limit (P,)
+    the |du x dv|^2 below which a frame is degenerate; points and normals (P, K, 3) and usable
+    (P, K) are the outputs (unusable normals are left for the caller's fallback). Works through
+    the patches in chunks whose products and temporaries stay in cache, reusing its buffers.
+    """
+    _, P, _ = control.shape
+    K = basis.shape[1] // 3
+    B = max(1, min(P, _INNER_CHUNK_SAMPLES // max(K, 1)))
+    grid = np.empty((3 * B, 3 * K), dtype=control.dtype)
+    nx, ny, nz, length2, scratch = np.empty((5, B, K), dtype=control.dtype)
+    for p0 in range(0, P, B):
+        b = min(B, P - p0)
+        g = grid[: 3 * b]
+        np.matmul(control[:, p0 : p0 + b].reshape(3 * b, 20), basis, out=g)
+        (px, ux, vx), (py, uy, vy), (pz, uz, vz) = g.reshape(3, b, 3, K).transpose(0, 2, 1, 3)
+        cx, cy, cz, l2, t = nx[:b], ny[:b], nz[:b], length2[:b], scratch[:b]
+        np.multiply(uy, vz, out=cx)
+        cx -= np.multiply(uz, vy, out=t)
+        np.multiply(uz, vx, out=cy)
+        cy -= np.multiply(ux, vz, out=t)
+        np.multiply(ux, vy, out=cz)
+        cz -= np.multiply(uy, vx, out=t)
+        np.multiply(cx, cx, out=l2)
+        l2 += np.multiply(cy, cy, out=t)
+        l2 += np.multiply(cz, cz, out=t)
+        ok = usable[p0 : p0 + b]
+        np.greater(l2, limit[p0 : p0 + b, None], out=ok)
+        if not ok.all():
+            l2[~ok] = 1.0
+        np.sqrt(l2, out=l2)
+        np.divide(1.0, l2, out=l2)
+        out_p, out_n = points[p0 : p0 + b], normals[p0 : p0 + b]
+        for k, (position, normal) in enumerate(((px, cx), (py, cy), (pz, cz))):
+            out_p[:, :, k] = position
+            np.multiply(normal, l2, out=out_n[:, :, k])
 
 
 def _nondegenerate(normals: np.ndarray, a: np.ndarray, b: np.ndarray, floor: float) -> np.ndarray:

@@ -26,42 +26,56 @@ from lattice_core.rounding import RoundingStencil
 class TessellationPlan:
     """Everything tessellation number n needs besides the control points.
 
+    Split vertices come in two blocks. The *rim* (sub-patch corners and side samples, shared
+    between patches) comes first; the *inner* block follows, patch-major: inner sample ``k`` of
+    patch ``p`` is split vertex ``n_rim + p * (n - 1)^2 + k`` (and welded vertex
+    ``n_rim_welded + p * (n - 1)^2 + k``), in the order of ``inner_samples``. So the inner block is
+    one dense product with no gather, and only the rim needs gathering and welding.
+
     Attributes:
         n: tessellation number.
-        stacked_basis: (3 (n+1)^2, 20) Gregory basis on the grid: values, d/du, d/dv.
+        rim_basis: (3 Kr, 20) Gregory basis at the rim samples: values, d/du, d/dv.
+        inner_basis: (20, 3 Ki) the basis at the inner samples, transposed: values, d/du, d/dv.
+        inner_samples: (Ki,) grid samples s = j (n+1) + i with 0 < i, j < n, in block order.
         home_patch, home_sample: (Ns,) where each split vertex is evaluated.
-        home_flat: (Ns,) ``home_sample * P + home_patch``, the column in a (samples x patches)
-            grid flattened sample-major.
+        n_rim: split vertices in the rim block.
+        rim_flat: (n_rim,) ``rim sample index * P + home_patch``, the column of each rim vertex
+            in a (rim samples x patches) grid flattened sample-major.
         split_faces: (T, 3) triangles over split vertices (consistently oriented).
         weld: (Ns,) welded vertex of each split vertex (the identity without creases/boundaries
             that merge anything).
-        n_welded: number of welded vertices.
+        n_welded: number of welded vertices; n_rim_welded of them weld rim vertices.
         faces: (T, 3) triangles over welded vertices.
-        weld_matrix: (n_welded, Ns) CSR summing split rows into welded rows, None if identity.
+        rim_weld_matrix: (n_rim_welded, n_rim) CSR summing split rim rows into welded rows, None
+            if the weld is the identity.
         corner_rows, corner_faces: split vertices that are sub-patch corners, and their M1 face.
     """
 
     n: int
-    stacked_basis: np.ndarray
+    rim_basis: np.ndarray
+    inner_basis: np.ndarray
+    inner_samples: np.ndarray
     home_patch: np.ndarray
     home_sample: np.ndarray
-    home_flat: np.ndarray
+    n_rim: int
+    rim_flat: np.ndarray
     split_faces: np.ndarray
     weld: np.ndarray
     n_welded: int
+    n_rim_welded: int
     faces: np.ndarray
-    weld_matrix: sp.csr_matrix | None
+    rim_weld_matrix: sp.csr_matrix | None
     corner_rows: np.ndarray
     corner_faces: np.ndarray
 
-    def basis_as(self, dtype: type) -> np.ndarray:
-        """The stacked basis in ``dtype`` (float64 as built; other types converted once)."""
-        if np.dtype(dtype) == self.stacked_basis.dtype:
-            return self.stacked_basis
-        cache = self.__dict__.setdefault("_basis_by_dtype", {})
+    def bases_as(self, dtype: type) -> tuple[np.ndarray, np.ndarray]:
+        """(rim_basis, inner_basis) in ``dtype`` (float64 as built; others converted once)."""
+        if np.dtype(dtype) == self.rim_basis.dtype:
+            return self.rim_basis, self.inner_basis
+        cache = self.__dict__.setdefault("_bases_by_dtype", {})
         key = np.dtype(dtype).str
         if key not in cache:
-            cache[key] = self.stacked_basis.astype(dtype)
+            cache[key] = (self.rim_basis.astype(dtype), self.inner_basis.astype(dtype))
         return cache[key]
 
 
@@ -100,10 +114,27 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
     rank[np.argsort(first_of_key, kind="stable")] = np.arange(len(first_of_key))
     weld = rank[key_of_split]
     n_split, n_welded = len(split_unique), len(first_of_key)
-    weld_matrix = None
+
+    # Inner samples have keys of their own, numbered after every rim key (see _grid_ids), so
+    # they form the patch-major tail of both keyings.
+    t = np.arange(1, n)
+    inner_samples = (t[:, None] * (n + 1) + t[None, :]).ravel()
+    n_inner = P * len(inner_samples)
+    n_rim, n_rim_welded = n_split - n_inner, n_welded - n_inner
+    tail = np.arange(n_inner)
+    if not (
+        np.array_equal(split[:, inner_samples].ravel(), n_rim + tail)
+        and np.array_equal(weld[n_rim:], n_rim_welded + tail)
+    ):
+        raise AssertionError("inner samples are not the patch-major tail of the keying")
+    is_rim_sample = np.ones(samples, dtype=bool)
+    is_rim_sample[inner_samples] = False
+    rim_samples = np.flatnonzero(is_rim_sample)
+    rim_index = np.cumsum(is_rim_sample) - 1
+    rim_weld_matrix = None
     if n_welded != n_split:
-        weld_matrix = sp.csr_matrix(
-            (np.ones(n_split), (weld, np.arange(n_split))), shape=(n_welded, n_split)
+        rim_weld_matrix = sp.csr_matrix(
+            (np.ones(n_rim), (weld[:n_rim], np.arange(n_rim))), shape=(n_rim_welded, n_rim)
         )
     corner_face = np.full(n_split, -1, dtype=np.int64)
     for k, s in enumerate([0, n, samples - 1, samples - 1 - n]):  # (0,0), (n,0), (n,n), (0,n)
@@ -117,17 +148,23 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
     quads = quads.reshape(-1, 4)
     tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).reshape(-1, 3)
     u, v = gregory.grid(n)
+    rim_u, rim_v = u[rim_samples], v[rim_samples]
+    inner_u, inner_v = u[inner_samples], v[inner_samples]
     return TessellationPlan(
         n=n,
-        stacked_basis=np.concatenate(gregory.basis(u, v)),
+        rim_basis=np.concatenate(gregory.basis(rim_u, rim_v)),
+        inner_basis=np.ascontiguousarray(np.concatenate(gregory.basis(inner_u, inner_v)).T),
+        inner_samples=inner_samples,
         home_patch=home_patch,
         home_sample=home_sample,
-        home_flat=home_sample * P + home_patch,
+        n_rim=n_rim,
+        rim_flat=rim_index[home_sample[:n_rim]] * P + home_patch[:n_rim],
         split_faces=tris,
         weld=weld,
         n_welded=n_welded,
+        n_rim_welded=n_rim_welded,
         faces=weld[tris],
-        weld_matrix=weld_matrix,
+        rim_weld_matrix=rim_weld_matrix,
         corner_rows=corner_rows,
         corner_faces=corner_face[corner_rows],
     )
