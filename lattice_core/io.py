@@ -93,17 +93,24 @@ def read_mesh(path: str | os.PathLike, *, fix_orientation: bool = False) -> Latt
 
 def load(path: str | os.PathLike) -> LatticeMesh:
     """Load a LatticeMesh: ``.lat`` files (weights included) via :mod:`lattice_core.codec`,
+    X3D/VRML (``.x3d``, ``.x3dv``, ``.wrl``, weights included) via :mod:`lattice_core.x3d`,
     anything else via :func:`read_mesh`.
 
     Raises:
-        whatever the codec raises for a bad ``.lat`` file; otherwise as :func:`read_mesh`.
+        whatever the codec raises for a bad ``.lat`` file, MeshFileError for a bad X3D/VRML
+        file; otherwise as :func:`read_mesh`.
     """
     path = Path(path)
-    if path.suffix.lower() == ".lat":
-        # Imported here so the file readers work without the codec module (and its imports).
+    suffix = path.suffix.lower()
+    # Imported here so the file readers work without the codec and X3D modules (and imports).
+    if suffix == ".lat":
         from lattice_core import codec
 
         return codec.decode(path.read_bytes())
+    from lattice_core.x3d import LATTICE_EXTENSIONS, import_lattice
+
+    if suffix in LATTICE_EXTENSIONS:
+        return import_lattice(path)
     return read_mesh(path)
 
 

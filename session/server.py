@@ -622,14 +622,15 @@ async def _get_session(request: web.Request) -> web.Response:
         room = await server.room(session)
     except SessionNotFound as exc:
         return _json_error(404, "no_session", str(exc))
-    scene = room.committed_scene
+    # Read the scene and its seq together: ops may commit while the store lookup awaits.
+    scene, seq, epoch = room.committed_scene, room.committed, room.epoch
     info = await server.store.get_session(session)
     return web.json_response(
         {
             "session": session,
             "meta": {} if info is None else dict(info.meta),
-            "epoch": room.epoch,
-            "seq": room.committed,
+            "epoch": epoch,
+            "seq": seq,
             "hash": scene_hash(scene),
             "server_time": server.clock.now(),
             "online": sorted(p for p, person in scene.participants.items() if person.online),

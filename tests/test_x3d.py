@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
+import lattice_core
 from lattice_core import LatticeMesh, codec, round_mesh
 from lattice_core.cli import main as cli_main
 from lattice_core.io import MeshFileError
@@ -45,6 +46,17 @@ def test_round_trip_is_exact_with_weights(tmp_path, name, suffix):
     assert np.array_equal(back.vertices, mesh.vertices)
     assert np.array_equal(back.vertex_weights, mesh.vertex_weights)
     assert np.array_equal(back.edge_weights, mesh.edge_weights)
+
+
+@pytest.mark.parametrize("suffix", ENCODINGS)
+def test_lattice_core_load_and_the_cli_open_x3d_and_vrml(tmp_path, suffix, capsys):
+    mesh = with_weights(SHAPES["closed_mix"]())
+    path = export_lattice(mesh, tmp_path / f"mesh{suffix}")
+    back = lattice_core.load(path)
+    assert np.array_equal(back.vertices, mesh.vertices)
+    assert np.array_equal(back.edge_weights, mesh.edge_weights)
+    assert cli_main(["info", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["faces"] == mesh.n_faces
 
 
 @pytest.mark.parametrize("suffix", ENCODINGS)
