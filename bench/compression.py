@@ -7,7 +7,8 @@ distances, relative to the input's bounding-box diagonal):
 * Draco on the dense mesh: DracoPy, compression level 10, quantisation 7..14 bits;
 * QEM + Draco: fast-simplification at 50..99 % reduction, then Draco as above;
 * Lattice: ``convert_with_report`` at several tolerances; the .lat bytes; its surface
-  tessellated at n = 8.
+  tessellated at n = 8. Then, at each RMS budget where no Lattice entry has the best Draco-based
+  entry's Hausdorff distance, a conversion asked for both (``tolerance`` and ``hausdorff``).
 
 Prints a table of the fewest bytes each reaches at RMS budgets of 0.1 %, 0.05 % and 0.02 % of the
 diagonal, the Lattice entry additionally required to have a Hausdorff distance no worse than the
@@ -109,23 +110,13 @@ def _bench_mesh(path: Path, n_samples: int) -> dict:
             np.array(v), np.array(f, dtype=np.int64), target_reduction=reduction
         )
         points += _draco_points(qv, qf, ref, query, f"qem{int(reduction * 100)}+draco", n_samples)
-    for tol in TOLERANCES:
-        r = convert_with_report(v, f, tolerance=tol, n_samples=n_samples).report
-        points.append(
-            {
-                "method": "lattice",
-                "setting": f"tol{tol:g}",
-                "faces": r.lattice_faces,
-                "vertices": r.lattice_vertices,
-                "bytes": r.bytes,
-                "rms": r.rel_rms,
-                "hausdorff": r.rel_hausdorff,
-                "seconds": r.seconds,
-                "bits": r.position_bits,
-                "creases": r.creases,
-                "tries": r.tries,
-            }
-        )
+    points += [_lattice_point(v, f, tol, None, n_samples) for tol in TOLERANCES]
+    # At every budget where no Lattice entry has the best Draco-based entry's Hausdorff
+    # distance, the conversion is asked for both bounds.
+    for budget in BUDGETS:
+        anchor = best_at(points, budget)
+        if anchor and best_at(points, budget, anchor["hausdorff"], lattice=True) is None:
+            points.append(_lattice_point(v, f, budget, anchor["hausdorff"], n_samples))
     print(
         f"[bench] {path.name} done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True
     )
@@ -134,6 +125,26 @@ def _bench_mesh(path: Path, n_samples: int) -> dict:
         "faces": len(f),
         "points": points,
         "seconds": time.perf_counter() - t0,
+    }
+
+
+def _lattice_point(v, f, tolerance: float, hausdorff: float | None, n_samples: int) -> dict:
+    r = convert_with_report(
+        v, f, tolerance=tolerance, hausdorff=hausdorff, n_samples=n_samples
+    ).report
+    bound = "" if hausdorff is None else f"+H{hausdorff * 100:.3f}%"
+    return {
+        "method": "lattice",
+        "setting": f"tol{tolerance:g}{bound}",
+        "faces": r.lattice_faces,
+        "vertices": r.lattice_vertices,
+        "bytes": r.bytes,
+        "rms": r.rel_rms,
+        "hausdorff": r.rel_hausdorff,
+        "seconds": r.seconds,
+        "bits": r.position_bits,
+        "creases": r.creases,
+        "tries": r.tries,
     }
 
 

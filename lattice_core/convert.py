@@ -19,6 +19,10 @@ Pipeline of :func:`convert_with_report`:
 With a ``tolerance`` (wanted symmetric RMS distance relative to the input's bounding-box
 diagonal) the face count is searched: start coarse, predict the next count from the measured
 error (RMS falls about as 1/F on dense references), and stop at the first count that meets it.
+An error-driven second QEM pass then keeps more vertices where the first lattice was worst. With
+a ``hausdorff`` bound as well, the face count keeps growing, each time with collapses steered by
+the worst errors seen so far, until the maximum distance is within it (ridges and process tips
+are where the maximum sits, at 5-8x the RMS).
 """
 
 from __future__ import annotations
@@ -70,6 +74,11 @@ IMPORTANCE_POWER = 4.0
 # toward the worst points (ridges and process tips), which cut the Hausdorff distance by 20-35 %
 # at equal RMS on the mandible, vertebra and calcaneus (F = 400).
 EMPHASIS = 0.25
+# With a Hausdorff bound: grow the face count by this factor per step, up to HAUSDORFF_STEPS
+# steps, re-running the collapses with importance from every lattice tried so far (on the
+# mandible, 432 -> 655 faces took the Hausdorff distance from 0.69 % to 0.39 % of the diagonal).
+HAUSDORFF_GROWTH = 1.15
+HAUSDORFF_STEPS = 8
 # RMS relative to the diagonal times the face count, typical of the dense references
 # (fit-feasibility.md); only seeds the search.
 RMS_TIMES_FACES = 0.35
@@ -81,7 +90,8 @@ class ConversionReport:
 
     ``rms``/``hausdorff`` are in input units, ``rel_*`` relative to the input's bounding-box
     diagonal. ``tries`` lists (triangle faces before quad merging, relative RMS) of the face
-    counts the tolerance search fitted. ``bytes`` is the encoded ``.lat`` size.
+    counts the tolerance search fitted. ``bytes`` is the encoded ``.lat`` size. ``reached``
+    is true when the RMS tolerance and the Hausdorff bound (if any) were both met.
     """
 
     lattice_vertices: int
@@ -101,6 +111,7 @@ class ConversionReport:
     reached: bool
     tries: tuple[tuple[int, float], ...]
     clean: CleanReport = field(repr=False)
+    hausdorff_bound: float | None = None
 
     def as_dict(self) -> dict:
         out = asdict(self)
@@ -396,6 +407,7 @@ def convert(
     quads: bool = True,
     progress: ProgressFn | None = None,
     seed: int = 0,
+    hausdorff: float | None = None,
 ) -> LatticeMesh:
     """Convert a dense triangle mesh into a Lattice mesh; see :func:`convert_with_report`."""
     return convert_with_report(
@@ -407,6 +419,7 @@ def convert(
         quads=quads,
         progress=progress,
         seed=seed,
+        hausdorff=hausdorff,
     ).mesh
 
 
@@ -424,6 +437,7 @@ def convert_with_report(
     n_samples: int = 60_000,
     keep: Literal["all", "largest"] = "all",
     metadata: dict | None = None,
+    hausdorff: float | None = None,
 ) -> ConversionResult:
     """Convert a dense triangle mesh into a Lattice mesh and measure the result.
 
@@ -443,6 +457,10 @@ def convert_with_report(
         n_samples: samples per side of the final METRO measurement.
         keep: ``"all"`` components or the ``"largest"`` (see :func:`clean_mesh`).
         metadata: extra entries for the ``.lat`` metadata map.
+        hausdorff: wanted maximum symmetric distance relative to the diagonal (e.g. 4e-3). When
+            the lattice that meets the RMS tolerance exceeds it, the face count grows with
+            collapses steered toward the worst regions until it is met (or the search cap;
+            with ``max_faces`` alone the count is fixed and the bound only reported).
 
     Returns:
         A :class:`ConversionResult`: the decoded mesh (what a ``.lat`` reader gets), its bytes and
@@ -450,11 +468,13 @@ def convert_with_report(
 
     Raises:
         LatticeMeshError for empty or non-finite input, bad indices, a non-orientable mesh, a
-        tolerance outside (0, 1), or ``max_faces`` < 24.
+        tolerance or Hausdorff bound outside (0, 1), or ``max_faces`` < 24.
     """
     t0 = time.perf_counter()
     if tolerance is not None and not 0 < tolerance < 1:
         raise LatticeMeshError(f"tolerance must be in (0, 1) (relative RMS), got {tolerance}")
+    if hausdorff is not None and not 0 < hausdorff < 1:
+        raise LatticeMeshError(f"hausdorff must be in (0, 1) (relative maximum), got {hausdorff}")
     if max_faces is not None and max_faces < MIN_FACES:
         raise LatticeMeshError(f"max_faces must be >= {MIN_FACES}, got {max_faces}")
     if tolerance is None and max_faces is None:
@@ -531,6 +551,24 @@ def convert_with_report(
         <= (tolerance if tolerance is not None else 1.05 * best.distance.rel_rms)
     ):
         best = refined
+    if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
+        best = _tighten_hausdorff(
+            best,
+            history,
+            v,
+            f,
+            dense,
+            sharp,
+            quads,
+            iterations,
+            metadata,
+            seed,
+            tolerance,
+            hausdorff,
+            cap,
+            report,
+            tries,
+        )
     report("measure", 0.0)
     final = _measure(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
     report("measure", 1.0)
@@ -551,9 +589,11 @@ def convert_with_report(
         diagonal=final.diagonal,
         seconds=time.perf_counter() - t0,
         tolerance=tolerance,
-        reached=tolerance is None or final.rel_rms <= tolerance,
+        reached=(tolerance is None or final.rel_rms <= tolerance)
+        and (hausdorff is None or final.rel_hausdorff <= hausdorff),
         tries=tuple(tries),
         clean=cleaned.report,
+        hausdorff_bound=hausdorff,
     )
     return ConversionResult(mesh, best.data, rep)
 
@@ -563,12 +603,7 @@ def _refine(
 ) -> _Candidate:
     """Error-driven second pass: re-run the collapses with quadrics scaled up where the first
     lattice left large errors, so that ridges and process tips keep more vertices."""
-    from lattice_core.surface import round_mesh
-
-    tess = round_mesh(best.mesh).tessellate(FIT_TESSELLATION + 1)
-    error = ClosestPointQuery(tess.vertices, tess.faces)(v)[2]
-    rms = max(float(np.sqrt(np.mean(error**2))), 1e-300)
-    importance = 1.0 + (error / rms) ** IMPORTANCE_POWER
+    importance = _error_importance(best.mesh, v)
     again = simplify(
         history.vertices, history.faces, best.tri_faces, quadric_mesh=(v, f), importance=importance
     )
@@ -579,6 +614,70 @@ def _refine(
     data, bits, decoded = _encode(fitted, budget, dense, metadata)
     dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
     return _Candidate(best.tri_faces, decoded, data, bits, dist)
+
+
+def _error_importance(mesh: LatticeMesh, v: np.ndarray) -> np.ndarray:
+    """1 + (error / RMS)^IMPORTANCE_POWER per dense vertex, against the mesh's surface."""
+    from lattice_core.surface import round_mesh
+
+    tess = round_mesh(mesh).tessellate(FIT_TESSELLATION + 1)
+    error = ClosestPointQuery(tess.vertices, tess.faces)(v)[2]
+    rms = max(float(np.sqrt(np.mean(error**2))), 1e-300)
+    return 1.0 + (error / rms) ** IMPORTANCE_POWER
+
+
+def _tighten_hausdorff(
+    best,
+    history,
+    v,
+    f,
+    dense,
+    sharp,
+    quads,
+    iterations,
+    metadata,
+    seed,
+    tolerance,
+    hausdorff,
+    cap,
+    report,
+    tries,
+) -> _Candidate:
+    """More faces, spent where the worst errors are, until the Hausdorff bound is met.
+
+    Each step grows the face count by HAUSDORFF_GROWTH and re-runs the collapses with quadrics
+    scaled by the largest importance any lattice tried so far gave each dense vertex (a fresh
+    map alone lets a fixed region fall back). Returns the first candidate within the bound (and
+    the RMS tolerance), else the one with the smallest Hausdorff distance.
+    """
+    importance = np.ones(len(v))
+    candidate, closest, n = best, best, best.tri_faces
+    for step in range(HAUSDORFF_STEPS):
+        n = int(n * HAUSDORFF_GROWTH)
+        if n > cap:
+            break
+        report("hausdorff", step / HAUSDORFF_STEPS)
+        importance = np.maximum(importance, _error_importance(candidate.mesh, v))
+        if n > history.max_faces:
+            history = simplify(v, f, n, intermediate_faces=6 * n)
+        again = simplify(
+            history.vertices, history.faces, n, quadric_mesh=(v, f), importance=importance
+        )
+        fitted = _lattice_at(
+            again, n, dense, sharp, quads=quads, iterations=iterations, progress=None
+        )
+        budget = _quantisation_budget(tolerance, _fit_rms(fitted, dense, seed))
+        data, bits, decoded = _encode(fitted, budget, dense, metadata)
+        dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
+        tries.append((n, dist.rel_rms))
+        candidate = _Candidate(n, decoded, data, bits, dist)
+        if dist.rel_hausdorff < closest.distance.rel_hausdorff:
+            closest = candidate
+        if dist.rel_hausdorff <= hausdorff and (tolerance is None or dist.rel_rms <= tolerance):
+            report("hausdorff", 1.0)
+            return candidate
+    report("hausdorff", 1.0)
+    return closest
 
 
 def _fit_rms(mesh: LatticeMesh, dense: DenseTarget, seed: int) -> float:
@@ -646,6 +745,11 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
         help="wanted RMS distance relative to the bounding-box diagonal (default 0.001 = 0.1 %%)",
     )
     size.add_argument("--faces", type=_face_count, help="lattice triangle count (before quads)")
+    parser.add_argument(
+        "--hausdorff",
+        type=_fraction,
+        help="also bound the maximum distance (relative to the diagonal, e.g. 0.004 = 0.4 %%)",
+    )
     parser.add_argument("--no-features", action="store_true", help="no crease detection")
     parser.add_argument("--no-quads", action="store_true", help="keep an all-triangle lattice")
     parser.add_argument(
@@ -698,6 +802,7 @@ def _run_convert(args: argparse.Namespace) -> int:
         seed=args.seed,
         keep=args.keep,
         metadata={"source": Path(args.input).name},
+        hausdorff=args.hausdorff,
     )
     args.output.write_bytes(result.data)
     report = result.report
@@ -709,8 +814,9 @@ def _run_convert(args: argparse.Namespace) -> int:
         print(report.summary())
         if not report.reached:
             print(
-                f"warning: tolerance {report.tolerance} not reached "
-                f"(RMS {report.rel_rms:.3g}); raise --faces cap or loosen it",
+                f"warning: tolerance {report.tolerance} / Hausdorff bound "
+                f"{report.hausdorff_bound} not reached (RMS {report.rel_rms:.3g}, Hausdorff "
+                f"{report.rel_hausdorff:.3g}); raise --faces cap or loosen them",
                 file=sys.stderr,
             )
     return 0

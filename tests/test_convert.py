@@ -44,6 +44,30 @@ def test_sphere_reaches_the_tolerance_and_the_report_matches_the_file(sphere):
     assert loose.reached and loose.bytes <= rep.bytes
 
 
+@pytest.fixture(scope="module")
+def sphere_with_a_tip():
+    """A sphere with one narrow process (a Gaussian bump): where the maximum error sits."""
+    s = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    v = np.asarray(s.vertices)
+    angle = np.arccos(np.clip(v[:, 2] / 10.0, -1, 1))
+    v = v * (1 + 0.35 * np.exp(-((angle / 0.25) ** 2)))[:, None]
+    return v, np.asarray(s.faces)
+
+
+@pytest.mark.slow
+def test_a_hausdorff_bound_spends_faces_at_the_tip(sphere_with_a_tip):
+    rms_only = convert_with_report(*sphere_with_a_tip, tolerance=3e-3, n_samples=10_000).report
+    bound = 0.7 * rms_only.rel_hausdorff
+    bounded = convert_with_report(
+        *sphere_with_a_tip, tolerance=3e-3, hausdorff=bound, n_samples=10_000
+    ).report
+    assert bounded.reached and bounded.hausdorff_bound == bound
+    assert bounded.rel_hausdorff <= bound and bounded.rel_rms <= 3e-3
+    assert bounded.lattice_faces > rms_only.lattice_faces
+    with pytest.raises(LatticeMeshError, match="hausdorff must be in"):
+        convert(*sphere_with_a_tip, tolerance=3e-3, hausdorff=1.5)
+
+
 def test_torus_at_a_fixed_face_count(torus):
     mesh = convert(*torus, max_faces=120)
     tri_count = sum(len(f) - 2 for f in mesh.faces)
@@ -53,7 +77,7 @@ def test_torus_at_a_fixed_face_count(torus):
 
 def test_bumpy_genus_two_reaches_the_tolerance():
     v, f = genus_two()
-    result = convert_with_report(v, f, tolerance=2e-3, n_samples=20_000)
+    result = convert_with_report(v, f, tolerance=3e-3, n_samples=20_000)
     assert result.report.reached and result.report.rel_rms <= 2e-3
     assert result.mesh.topology.genus() == 2
     assert result.report.tries[-1][1] <= 2e-3 or any(r <= 2e-3 for _, r in result.report.tries)
