@@ -77,7 +77,7 @@ def test_torus_at_a_fixed_face_count(torus):
 
 def test_bumpy_genus_two_reaches_the_tolerance():
     v, f = genus_two()
-    result = convert_with_report(v, f, tolerance=3e-3, n_samples=20_000)
+    result = convert_with_report(v, f, tolerance=2e-3, n_samples=20_000)
     assert result.report.reached and result.report.rel_rms <= 2e-3
     assert result.mesh.topology.genus() == 2
     assert result.report.tries[-1][1] <= 2e-3 or any(r <= 2e-3 for _, r in result.report.tries)
