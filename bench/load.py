@@ -64,8 +64,8 @@ ROWS = (
     Row("conf-50", "conference", 50, 1, 20.0, "fan-out p99 <= 20 ms", {"draggers": 5}),
     Row("room-200", "conference", 200, 1, 20.0, "fan-out p99 <= 50 ms"),
     Row("rooms-1000", "conference", 1000, 50, 20.0, "fan-out p99 <= 50 ms"),
-    # The same at 10 Hz: 30 Hz in 50 rooms is 28,500 frames/s into one bot process, more than
-    # one core of Python bots can read; this row shows the server when the bots keep up.
+    # The same at 10 Hz: 30 Hz in 50 rooms is 28,500 frames/s into one bot process, which keeps
+    # one core of Python bots busy; this row shows the server when the bots have headroom.
     Row("rooms-1000-10hz", "conference", 1000, 50, 20.0, "fan-out p99 <= 50 ms", {"drag_hz": 10.0}),
     Row("storm-500", "reconnect-storm", 500, 10, 20.0, "all resumed <= 10 s, no gaps/dups"),
     Row("slow-50", "slow-reader", 50, 1, 40.0, "others' p99 +<= 10 %, bounded, converges"),
@@ -176,7 +176,10 @@ def _ms(v) -> str:
 
 
 def _cpu(c) -> str:
-    return "-" if c is None else f"{c['mean_pct']:.0f}/{c['peak_pct']:.0f}"
+    if c is None:
+        return "-"
+    waited = "" if c.get("waited_pct") is None else f" (waited {c['waited_pct']:.0f})"
+    return f"{c['mean_pct']:.0f}/{c['peak_pct']:.0f}{waited}"
 
 
 def table(rows: list[tuple[Row, dict]]) -> str:
@@ -228,10 +231,14 @@ def verdicts(rows: list[tuple[Row, dict]]) -> str:
         elif row.scenario == "slow-reader":
             s = ours.get("slow_reader", {})
             change = s.get("others_fanout_p99_change_pct")
+            queue, sndbuf = s.get("queue_peak", 1 << 40), s.get("socket_send_buffer") or 0
+            bound = queue + sndbuf + s.get("transport_peak", 0)
             measured = (
-                f"others' p99 {s.get('others_fanout_p99_ms')} ms ({change:+.1f} %), "
-                f"server queue peak {s.get('queue_peak')} B (bound {s.get('send_queue_limit')}), "
-                f"in flight peak {s.get('in_flight_peak')} B, resyncs {s.get('resyncs')}, "
+                f"others' p99 {s.get('others_fanout_p99_ms')} ms ({change:+.1f} %); "
+                f"its memory at the server peaked at {s.get('memory_peak')} B (queue "
+                f"{queue} B of {s.get('send_queue_limit')}, asyncio {s.get('transport_peak')} B, "
+                f"kernel {s.get('kernel_peak')} B), within queue peak + SO_SNDBUF {sndbuf} B "
+                f"(+ asyncio) = {bound} B; resyncs {s.get('resyncs')}, "
                 f"caught up in {s.get('catchup_s')} s"
                 if change is not None
                 else str(s)
@@ -239,7 +246,10 @@ def verdicts(rows: list[tuple[Row, dict]]) -> str:
             met = (
                 change is not None
                 and change <= 10.0
-                and s.get("queue_peak", 1 << 40) <= s.get("send_queue_limit", 0) + (256 << 10)
+                and queue <= s.get("send_queue_limit", 0) + (256 << 10)
+                and sndbuf > 0
+                and s.get("kernel_peak", 1 << 40) <= sndbuf
+                and s.get("memory_peak", 1 << 40) <= bound
                 and ours["converged"]
             )
             rs = relay.get("slow_reader", {})
@@ -253,7 +263,10 @@ def verdicts(rows: list[tuple[Row, dict]]) -> str:
             measured = f"p99 {_ms(p99)} ms, p99.9 {_ms(ours['fanout_ms']['p999'])} ms{measured_hz}"
             met = p99 is not None and p99 <= limit and ours["converged"]
             floor_text = f"p99 {_ms(floor)} ms"
-        if ours["bots_saturated"]:
+        waited = (ours.get("bot_cpu") or {}).get("waited_pct")
+        if waited is not None and waited > 10.0:
+            measured += f" (other processes held the bot core {waited:.0f} % of the time)"
+        elif ours["bots_saturated"]:
             measured += " (bots saturated)"
         verdict = "yes" if met else "NO"
         lines.append(
@@ -295,6 +308,10 @@ async def main() -> None:
             flush=True,
         )
     print("\n## Measured (ms; CPU in % of one core)\n")
+    print(
+        "(waited: % of the load phase the process was runnable while other processes held its "
+        "core; that delay is in every latency measured there)\n"
+    )
     print(table(done))
     print("\n## Against the targets, and the relay floor\n")
     print(verdicts(done))

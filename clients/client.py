@@ -9,6 +9,11 @@ Reconnects are automatic, with full-jitter exponential backoff (``uniform(0, min
 2**attempt))``); the client resumes from (epoch, last seq) and resends every unacked op with
 its original client seq, which the server applies exactly once.
 
+Frames are handled in the socket's data callback, not by a task woken per frame
+(:class:`_DirectFrames`), and the liveness check costs nothing per frame: after
+:data:`HEARTBEAT` s without a frame the client pings the server, and it reconnects when nothing
+arrives within half that again.
+
 Models are fetched once per sha256 over HTTP and tessellated locally at the client's level of
 detail ``n`` (``lattice_core.round_mesh(mesh).tessellate(n)``), cached per (model, n) and per
 node for lattice edits; changing ``n`` re-tessellates without downloading anything.
@@ -27,7 +32,7 @@ import contextlib
 import logging
 import random
 import secrets
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit, urlunsplit
@@ -39,6 +44,7 @@ from session.clock import Clock, MonotonicClock
 from session.ops import OpRejected, validate
 from session.protocol import (
     CLOSE_FORBIDDEN,
+    CLOSE_GOING_AWAY,
     CLOSE_NO_SESSION,
     CLOSE_PROTOCOL,
     CLOSE_UNAUTHORIZED,
@@ -55,6 +61,8 @@ if TYPE_CHECKING:
 log = logging.getLogger("lattice.client")
 
 MAX_IN_FLIGHT = 512  # unacked ops; below the server's dedup window of 1024
+# Seconds without a frame from the server before the client pings it (see _check_alive).
+HEARTBEAT = 20.0
 FATAL_CLOSE_CODES = frozenset(
     {CLOSE_UNAUTHORIZED, CLOSE_PROTOCOL, CLOSE_FORBIDDEN, CLOSE_NO_SESSION}
 )
@@ -105,6 +113,7 @@ class ClientStatistics:
     tessellations: int
     clock_offset: float
     best_rtt: float | None
+    direct_delivery: bool  # frames are handled in the socket's data callback (_DirectFrames)
 
 
 def parse_link(link: str) -> tuple[str, str | None]:
@@ -200,6 +209,10 @@ class SessionClient:
         self._changed = asyncio.Event()
         self._listeners: dict[str, list[Callable[..., Any]]] = {e: [] for e in EVENTS}
         self._last_error: tuple[str, str] | None = None
+        self._welcomed = False
+        self._heartbeat: asyncio.TimerHandle | None = None
+        self._background: set[asyncio.Task] = set()
+        self._direct: _DirectFrames | None = None
         self._ping_id = 0
         self._pings: dict[int, asyncio.Future] = {}
         self.clock_offset = 0.0
@@ -371,9 +384,13 @@ class SessionClient:
         """One connection's life; returns whether it got as far as welcome."""
         assert self._http is not None
         welcomed = False
-        async with self._http.ws_connect(self.ws_url, max_msg_size=0, heartbeat=20.0) as ws:
+        loop = asyncio.get_running_loop()
+        async with self._http.ws_connect(self.ws_url, max_msg_size=0) as ws:
             self._ws = ws
             self._synced.clear()
+            self._welcomed = False
+            # Before hello, while nothing can be queued; it delivers once the loop below starts.
+            direct = self._direct = _DirectFrames.install(ws, self._took_frame)
             resume = None if self.epoch is None else [self.epoch, self.seq]
             hello = {
                 "t": "hello",
@@ -387,40 +404,88 @@ class SessionClient:
                 op, _ = self._pending[cseq]
                 await ws.send_bytes(encode_frame({"t": "op", "cseq": cseq, "op": op}))
             self._emit("state", True)
+            frames = self._stats["frames_in"]
+            self._heartbeat = loop.call_later(HEARTBEAT, self._check_alive, ws, frames, False)
             code = None
             try:
+                # Once direct delivery has started, binary frames never reach this loop: it only
+                # sees the close (aiohttp answers pings itself). It starts when the frames that
+                # arrived before the loop (during the resends) have been read here, in order.
                 while True:
+                    if direct is not None and not direct.started:
+                        direct.start()
                     msg = await ws.receive()
                     if msg.type == aiohttp.WSMsgType.CLOSE:
                         code = msg.data  # the frame's code; ws.close_code can say 1006 in a race
                     if msg.type in _END:
                         break
-                    if msg.type != aiohttp.WSMsgType.BINARY:
-                        continue
-                    self._stats["frames_in"] += 1
-                    self._stats["bytes_in"] += len(msg.data)
-                    try:
-                        frame = decode_server_frame(msg.data)
-                    except FrameError as exc:
-                        log.warning("bad frame from server: %s", exc)
-                        continue
-                    if frame["t"] == "welcome":
-                        welcomed = True
-                    await self._handle(frame)
+                    if msg.type == aiohttp.WSMsgType.BINARY:
+                        self._took_frame(msg.data)
             finally:
+                if direct is not None:
+                    direct.stop()
+                    self._direct = None
+                if self._heartbeat is not None:
+                    self._heartbeat.cancel()
                 self._ws = None
                 self._synced.clear()
                 self._emit("state", False)
+            welcomed = self._welcomed
             code = code or ws.close_code
         if code in FATAL_CLOSE_CODES and not self._closing:
             err_code, message = self._last_error or ("closed", f"closed with code {code}")
             self.error = ClientRejected(err_code, message, code)
         return welcomed
 
+    def _check_alive(self, ws: aiohttp.ClientWebSocketResponse, seen: int, pinged: bool) -> None:
+        """The heartbeat, at no cost per frame: a connection that read no frame for HEARTBEAT s
+        is pinged (the server answers with a pong frame); one that then reads nothing for
+        HEARTBEAT / 2 more is closed, and the client reconnects."""
+        if ws is not self._ws or ws.closed:
+            return
+        loop = asyncio.get_running_loop()
+        frames = self._stats["frames_in"]
+        if frames != seen:
+            handle = loop.call_later(HEARTBEAT, self._check_alive, ws, frames, False)
+        elif not pinged:
+            ping = encode_frame({"t": "ping", "ct": self.clock.now()})
+            self._spawn(_send_quietly(ws, ping))
+            handle = loop.call_later(HEARTBEAT / 2, self._check_alive, ws, frames, True)
+        else:
+            log.warning("no frame from the server %g s after a ping; reconnecting", HEARTBEAT / 2)
+            self._spawn(ws.close(code=CLOSE_GOING_AWAY, message=b"no answer to a ping"))
+            return
+        self._heartbeat = handle
+
+    def _spawn(self, coro: Coroutine[Any, Any, Any]) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._background.add(task)  # the loop keeps only a weak reference
+        task.add_done_callback(self._background.discard)
+
     # -- incoming frames --------------------------------------------------------------------------
-    async def _handle(self, frame: dict) -> None:
+    def _took_frame(self, data: bytes) -> None:
+        """One binary message from the server (called from the protocol's data callback when
+        the frames are delivered directly, else from the receive loop)."""
+        stats = self._stats
+        stats["frames_in"] += 1
+        stats["bytes_in"] += len(data)
+        try:
+            frame = decode_server_frame(data)
+        except FrameError as exc:
+            log.warning("bad frame from server: %s", exc)
+            return
+        self._handle(frame)
+
+    def _handle(self, frame: dict) -> None:
         kind = frame["t"]
-        if kind == "welcome":
+        if kind == "eph":  # the bulk of the traffic: first
+            self._stats["eph_received"] += 1
+            self.presence[(frame["by"], frame["kind"], frame.get("node"))] = frame
+            self._emit("ephemeral", frame)
+        elif kind == "ops":
+            self._apply_ops(frame["ops"])
+        elif kind == "welcome":
+            self._welcomed = True
             epoch = frame["epoch"]
             self.session = frame["session"]
             self.participant = frame["participant"]
@@ -439,8 +504,6 @@ class SessionClient:
             self.epoch = frame["epoch"]
             self._awaiting_snapshot = False
             self._replace_mirror(scene_from_wire(frame["scene"]), frame["seq"])
-        elif kind == "ops":
-            self._apply_ops(frame["ops"])
         elif kind == "ack":
             cseq = frame["cseq"]
             entry = self._pending.pop(cseq, None)
@@ -463,10 +526,6 @@ class SessionClient:
                     _fail(entry[1], error)
             self._emit("error", code, message, frame)
             self._changed.set()
-        elif kind == "eph":
-            self._stats["eph_received"] += 1
-            self.presence[(frame["by"], frame["kind"], frame.get("node"))] = frame
-            self._emit("ephemeral", frame)
         elif kind == "pong":
             future = self._pings.pop(frame.get("id"), None)
             if future is not None and not future.done():
@@ -717,6 +776,7 @@ class SessionClient:
             tessellations=s["tessellations"],
             clock_offset=self.clock_offset,
             best_rtt=self.best_rtt,
+            direct_delivery=self._direct is not None and self._direct.started,
         )
 
     # -- models and tessellation ------------------------------------------------------------------
@@ -830,3 +890,108 @@ async def _send_quietly(ws: aiohttp.ClientWebSocketResponse, data: bytes) -> Non
     # A send racing a disconnect is not an error: unacked ops are resent on reconnect.
     with contextlib.suppress(ConnectionError, RuntimeError, aiohttp.ClientError):
         await ws.send_bytes(data)
+
+
+class _DirectFrames:
+    """Hands the binary messages of one aiohttp client WebSocket to a callback from the
+    protocol's data callback, instead of queueing each one for the reader task.
+
+    With ``ws.receive()``, every message wakes the task that awaits it (a future, a scheduled
+    step, three coroutine frames resumed), which is most of what a small frame costs a client:
+    bots reading 28,500 drag frames/s in one process spent about half their time there. The
+    callback runs in the same event-loop step that read the bytes, in arrival order. Everything
+    else (close, ping, pong and text messages, end of stream, errors) still goes to the socket's
+    own queue, so ``ws.receive()`` and ``ws.close()`` behave as before; an exception from the
+    callback is put on that queue too, and the receive loop sees it as a failed connection.
+
+    This swaps the message queue behind aiohttp's WebSocket parser, which aiohttp does not
+    offer publicly; :meth:`install` checks what it relies on and returns None (the client then
+    reads through ``receive()``) when this aiohttp is built differently.
+    """
+
+    _queue_class: type | None = None
+    _unavailable = False
+
+    def __init__(self, sink: Any, on_frame: Callable[[bytes], None]) -> None:
+        self._sink = sink
+        self._on_frame = on_frame
+        self.started = False
+
+    @classmethod
+    def install(
+        cls, ws: aiohttp.ClientWebSocketResponse, on_frame: Callable[[bytes], None]
+    ) -> _DirectFrames | None:
+        """Prepare to deliver ``ws``'s binary messages to ``on_frame(data)`` (from
+        :meth:`start` until :meth:`stop`; until then they are queued as usual). None if this
+        aiohttp cannot, or if messages are already queued."""
+        queue_class = cls._sink_class()
+        if queue_class is None:
+            return None
+        try:
+            from aiohttp._websocket.reader import WebSocketReader
+
+            protocol = ws._conn.protocol  # type: ignore[union-attr]
+            queue = ws._reader
+            if protocol is None or protocol._payload is not queue or queue._buffer:
+                return None
+            sink = queue_class(protocol, queue)
+            parser = WebSocketReader(sink, 0, False, True)
+            protocol.set_parser(parser, sink)
+            ws._parser = parser  # the response owns its parser (aiohttp releases it on close)
+        except (AttributeError, ImportError, TypeError) as exc:
+            log.debug("direct frame delivery unavailable: %r", exc)
+            return None
+        return cls(sink, on_frame)
+
+    def start(self) -> bool:
+        """Deliver directly from now on, if no message waits in the queue (it would be
+        overtaken): the caller reads those first and calls again."""
+        if self._sink.queue._buffer:
+            return False
+        self._sink.on_frame = self._on_frame
+        self.started = True
+        return True
+
+    def stop(self) -> None:
+        """Later binary messages go to the socket's queue (nobody reads them any more)."""
+        self._sink.on_frame = None
+        self.started = False
+
+    @classmethod
+    def _sink_class(cls) -> type | None:
+        if cls._queue_class is None and not cls._unavailable:
+            try:
+                from aiohttp._websocket.reader import WebSocketDataQueue
+            except ImportError:
+                cls._unavailable = True
+                return None
+
+            class Sink(WebSocketDataQueue):  # type: ignore[misc, valid-type]
+                def __init__(self, protocol: Any, queue: Any) -> None:
+                    super().__init__(protocol, 2**16, loop=asyncio.get_running_loop())
+                    self.queue = queue
+                    self.on_frame: Callable[[bytes], None] | None = None
+
+                def feed_data(self, data: Any, size: int) -> None:
+                    on_frame = self.on_frame
+                    if on_frame is None or data[0] is not aiohttp.WSMsgType.BINARY:
+                        self.queue.feed_data(data, size)
+                        return
+                    try:
+                        on_frame(data[1])
+                    except Exception as exc:  # never into aiohttp's parser: fail the connection
+                        log.exception("handling a frame from the server failed")
+                        self.on_frame = None
+                        self.queue.set_exception(exc)
+
+                def feed_eof(self) -> None:
+                    self.queue.feed_eof()
+
+                def is_eof(self) -> bool:
+                    return self.queue.is_eof()
+
+                def set_exception(self, exc: BaseException, *cause: BaseException) -> None:
+                    self.queue.set_exception(exc, *cause)
+
+            cls._queue_class = Sink
+        return cls._queue_class

@@ -34,6 +34,12 @@ def add_serve(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--public-url", help="base URL for join links (default http://HOST:PORT)")
     parser.add_argument("--rate-limit", type=float, help="frames/s per connection (default 120)")
+    parser.add_argument(
+        "--socket-send-buffer",
+        type=int,
+        help="SO_SNDBUF of each WebSocket socket in bytes, the kernel's share of a slow "
+        "client's memory (default 65536; 0: the kernel's autotuned default)",
+    )
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     parser.set_defaults(func=run_serve)
 
@@ -55,6 +61,10 @@ async def _serve(args: argparse.Namespace) -> int:
             raise SystemExit(f"--rate-limit={args.rate_limit} must be positive")
         limits = replace(limits, rate=args.rate_limit, burst=max(1, int(2 * args.rate_limit)))
     config = ServerConfig(Path(args.data), limits=limits, public_url=args.public_url)
+    if args.socket_send_buffer is not None:
+        if args.socket_send_buffer < 0:
+            raise SystemExit(f"--socket-send-buffer={args.socket_send_buffer} must be >= 0")
+        config.socket_send_buffer = args.socket_send_buffer or None
     running = await start_server(config, args.host, args.port)
     print(
         f"lattice serve: listening on {running.url} (data: {Path(args.data).resolve()})", flush=True

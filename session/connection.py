@@ -10,12 +10,20 @@ Outbound frames are of three classes:
   frames pile up past the same byte bound is closed.
 - ephemeral frames: coalesced per key (sender, kind, node): a newer frame replaces a queued older
   one (and moves to the back), and past ``Limits.eph_queue`` the oldest is dropped.
+
+A frame for a connection whose queue is empty, whose writer is idle and whose socket has taken
+everything written so far is written to the socket at once, as a WebSocket frame built once per
+fan-out (:func:`ws_frame`), without a round trip through the writer task: that hop was most of
+what one more receiver cost a drag frame. Anything else waits in the queue as described above,
+so a slow client still costs the queue bound plus its socket's send buffer, no more.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
+import struct
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,6 +32,12 @@ from typing import Any
 from aiohttp import web
 
 from session.protocol import CLOSE_POLICY, ConnState, Limits
+
+try:  # the kernel's send-queue fill level (statistics only); not on Windows
+    import fcntl
+    import termios
+except ImportError:  # pragma: no cover
+    fcntl = termios = None  # type: ignore[assignment]
 
 _OPS, _CTL, _EPH, _SNAP = 0, 1, 2, 3
 
@@ -48,6 +62,34 @@ class ConnectionStatistics:
     resyncs: int
     eph_dropped: int
     rate_limited: int
+    transport_buffered_bytes: int | None  # written, still in the process (asyncio's buffer)
+    socket_unsent_bytes: int | None  # in the kernel's send queue, not yet acknowledged
+    socket_send_buffer: int | None  # SO_SNDBUF as the kernel reports it (Linux: twice the set)
+
+
+_PACK_SHORT = struct.Struct("!BB").pack
+_PACK_MEDIUM = struct.Struct("!BBH").pack
+_PACK_LONG = struct.Struct("!BBQ").pack
+_last_frame: tuple[bytes, bytes] = (b"", b"")
+
+
+def ws_frame(data: bytes) -> bytes:
+    """``data`` as one unmasked, uncompressed binary WebSocket frame (RFC 6455 section 5.2),
+    the form a server sends. A fan-out passes the same ``data`` to every receiver: the frame of
+    the last ``data`` is kept, so it is built once."""
+    global _last_frame
+    if _last_frame[0] is data:
+        return _last_frame[1]
+    n = len(data)
+    if n < 126:
+        header = _PACK_SHORT(0x82, n)
+    elif n < 65536:
+        header = _PACK_MEDIUM(0x82, 126, n)
+    else:
+        header = _PACK_LONG(0x82, 127, n)
+    frame = header + data
+    _last_frame = (data, frame)
+    return frame
 
 
 class _Entry:
@@ -65,14 +107,25 @@ class Connection:
     Args:
         ws: the prepared aiohttp WebSocketResponse.
         limits: queue bounds.
+        transport: the connection's transport (``request.transport``), to write frames straight
+            to the socket when nothing is waiting (see the module docstring); None: every frame
+            goes through the writer task.
 
     The room sets ``snapshot`` (returns the snapshot frame of its committed scene, used on
     resync) and ``role`` (the participant's current role) when the client joins.
     """
 
-    def __init__(self, ws: web.WebSocketResponse, limits: Limits) -> None:
+    def __init__(
+        self,
+        ws: web.WebSocketResponse,
+        limits: Limits,
+        *,
+        transport: asyncio.WriteTransport | None = None,
+    ) -> None:
         self.ws = ws
         self.limits = limits
+        self._transport = transport
+        self._sending = False  # the writer task holds a frame it has not finished writing
         self.state = ConnState.AWAITING_HELLO
         self.session: str | None = None
         self.participant: str | None = None
@@ -107,7 +160,8 @@ class Connection:
         if self._queued_bytes + len(data) > self.limits.send_queue_bytes:
             self._start_resync()
             return
-        self._push(_Entry(_OPS, data))
+        if not self._write_now(data):
+            self._push(_Entry(_OPS, data))
 
     def send_control(self, data: bytes) -> None:
         """Queue an ack, error, pong or welcome; never dropped (overflow closes the connection)."""
@@ -116,12 +170,12 @@ class Connection:
         if self._queued_bytes + len(data) > 2 * self.limits.send_queue_bytes:
             self.close_soon(CLOSE_POLICY, "client does not read its acks and errors")
             return
-        if data and self.state is not ConnState.CLOSING:
+        if data and self.state is not ConnState.CLOSING and not self._write_now(data):
             self._push(_Entry(_CTL, data))
 
     def send_ephemeral(self, key: Any, data: bytes) -> None:
         """Queue an ephemeral frame, replacing a queued one with the same key."""
-        if self._closed or self.state is not ConnState.LIVE:
+        if self._closed or self.state is not ConnState.LIVE or self._write_now(data):
             return
         old = self._eph.pop(key, None)
         if old is not None:
@@ -140,6 +194,26 @@ class Connection:
         the first snapshot after welcome (not counted in ``resyncs``)."""
         if not self._closed and self.state is ConnState.LIVE:
             self._start_resync(count=resync)
+
+    def _write_now(self, data: bytes) -> bool:
+        """Write ``data`` to the socket at once if nothing can be ahead of it: an empty queue,
+        no frame in the writer's hands, and a transport that has passed every byte written so
+        far to the kernel. False (nothing written) otherwise: the caller queues it."""
+        transport = self._transport
+        if (
+            transport is None
+            or self._queue
+            or self._sending
+            or self._closed
+            or self.ws.closed
+            or transport.is_closing()
+            or transport.get_write_buffer_size()
+        ):
+            return False
+        transport.write(ws_frame(data))
+        self.frames_out += 1
+        self.bytes_out += len(data)
+        return True
 
     def _push(self, entry: _Entry) -> None:
         self._queue.append(entry)
@@ -216,7 +290,11 @@ class Connection:
                     self._wake.clear()
                     await self._wake.wait()
                     continue
-                await self.ws.send_bytes(data)
+                self._sending = True
+                try:
+                    await self.ws.send_bytes(data)
+                finally:
+                    self._sending = False
                 self.frames_out += 1
                 self.bytes_out += len(data)
         except (ConnectionResetError, RuntimeError):
@@ -250,4 +328,27 @@ class Connection:
             resyncs=self.resyncs,
             eph_dropped=self.eph_dropped,
             rate_limited=self.rate_limited,
+            **self._socket_statistics(),
         )
+
+    def _socket_statistics(self) -> dict[str, int | None]:
+        """Where the bytes written but not yet delivered are: asyncio's buffer, the kernel's
+        send queue (Linux SIOCOUTQ), and that queue's limit (None when unknown)."""
+        out: dict[str, int | None] = dict.fromkeys(
+            ("transport_buffered_bytes", "socket_unsent_bytes", "socket_send_buffer")
+        )
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            return out
+        out["transport_buffered_bytes"] = transport.get_write_buffer_size()
+        sock = transport.get_extra_info("socket")
+        if sock is None:
+            return out
+        with contextlib.suppress(OSError):
+            out["socket_send_buffer"] = sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
+        if fcntl is None:
+            return out
+        with contextlib.suppress(OSError, AttributeError, ValueError):
+            unsent = fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
+            out["socket_unsent_bytes"] = struct.unpack("i", unsent)[0]
+        return out

@@ -27,6 +27,7 @@ import contextlib
 import logging
 import os
 import secrets
+import socket
 import time
 import weakref
 from dataclasses import asdict, dataclass, field
@@ -78,6 +79,10 @@ UPLOAD_ROLES = frozenset({"host", "presenter", "bot"})
 # WebSocket ping interval (s); aiohttp closes a connection whose pong is late by half of it, so
 # a silently lost client is noticed (and leaves) within about 7.5 s.
 HEARTBEAT = 5.0
+# Default SO_SNDBUF of a WebSocket connection (ServerConfig.socket_send_buffer): 64 KiB is
+# more than a second of drags for a room of 200 and the tail of a snapshot; the kernel
+# doubles it.
+SOCKET_SEND_BUFFER = 64 << 10
 
 
 @dataclass
@@ -91,6 +96,12 @@ class ServerConfig:
     store: op log override (default: SQLite in data_dir).
     public_url: base of join links (default http://HOST:PORT of the listening socket).
     max_upload: bytes accepted by POST /api/models.
+    socket_send_buffer: SO_SNDBUF requested for every WebSocket connection (Linux doubles it
+        and stops autotuning it), so that a slow client holds at most its send queue
+        (``limits.send_queue_bytes``) plus this much kernel memory; autotuning would grow it
+        to ``net.ipv4.tcp_wmem``'s maximum (4 MB by default). It also caps the bytes in flight
+        per connection: at 100 ms round trip, 128 KiB moves about 1.3 MB/s, so raise it for
+        large snapshots over long paths. None leaves the kernel's default.
     """
 
     data_dir: Path
@@ -100,6 +111,7 @@ class ServerConfig:
     store: OpLog | None = None
     public_url: str | None = None
     max_upload: int = 256 << 20
+    socket_send_buffer: int | None = SOCKET_SEND_BUFFER
 
 
 @dataclass
@@ -213,7 +225,15 @@ async def _ws_handler(request: web.Request) -> web.StreamResponse:
     # compress=False: permessage-deflate would re-encode the shared frame bytes per client.
     ws = web.WebSocketResponse(max_msg_size=limits.max_frame, heartbeat=HEARTBEAT, compress=False)
     await ws.prepare(request)
-    conn = Connection(ws, limits)
+    transport = request.transport
+    if transport is not None and server.config.socket_send_buffer is not None:
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(
+                    socket.SOL_SOCKET, socket.SO_SNDBUF, server.config.socket_send_buffer
+                )
+    conn = Connection(ws, limits, transport=transport)
     server.connections.add(conn)
     writer = asyncio.create_task(conn.run_writer(), name="ws-writer")
     room: Room | None = None

@@ -120,7 +120,12 @@ async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_pat
     # ...while the server's own queue for it kept its bound (one ops frame may land past it
     # before the overflow is seen; past the bound the connection is moved to resync).
     assert slow["queue_peak"] <= slow["send_queue_limit"] + 128 * 1024, slow
-    assert slow["memory_peak"] >= slow["in_flight_peak"]
+    # The kernel's part is capped by SO_SNDBUF (ServerConfig.socket_send_buffer), so what the
+    # slow client costs the server is bounded by the queue plus that buffer (plus asyncio's
+    # write buffer, which the writer drains before it passes its high-water mark).
+    assert slow["socket_send_buffer"] >= ServerConfig(tmp_path).socket_send_buffer, slow
+    assert slow["kernel_peak"] <= slow["socket_send_buffer"], slow
+    assert slow["memory_peak"] <= slow["queue_peak"] + slow["transport_peak"] + slow["kernel_peak"]
     assert slow["catchup_s"] is not None and slow["catchup_s"] < 30  # converged afterwards
     assert slow["others_fanout_p99_ms"][0] is not None
 
@@ -372,6 +377,127 @@ async def test_stats_endpoint_is_admin_only_and_names_connections(server):
     conn = next(c for c in stats["connections"] if c["client"] == client.client_id)
     assert conn["state"] == "LIVE" and conn["bytes_out"] > 0 and conn["resyncs"] == 0
     assert [r["session"] for r in stats["rooms"]] == ["s1"]
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("requested", [32 * 1024, None])
+async def test_server_caps_the_kernel_send_buffer_of_websocket_sockets(tmp_path, requested):
+    import socket
+
+    from clients.client import SessionClient
+
+    running = await start_server(
+        ServerConfig(tmp_path / "data", socket_send_buffer=requested), port=0
+    )
+    try:
+        await running.server.create_session("s1")
+        client = SessionClient(running.url, running.server.signer.mint("s1", "viewer"))
+        await client.connect()
+        (conn,) = list(running.server.connections)
+        sock = conn._transport.get_extra_info("socket")
+        applied = sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
+        stats = conn.statistics()
+        await client.close()
+    finally:
+        await running.stop()
+    assert stats.socket_send_buffer == applied and stats.socket_unsent_bytes is not None
+    if requested is None:  # the kernel's default, autotuned: no lock on the size
+        assert applied != 2 * 32 * 1024
+    else:  # Linux doubles the value for its bookkeeping; others keep it
+        assert applied in (requested, 2 * requested)
+
+
+@pytest.mark.asyncio
+async def test_fan_out_frames_parse_as_websocket_messages_of_every_length_class():
+    from aiohttp import WSMsgType
+    from aiohttp._websocket.reader import WebSocketDataQueue, WebSocketReader
+    from aiohttp.client_proto import ResponseHandler
+
+    from session.connection import ws_frame
+
+    # aiohttp's own client-side parser reads the frames the server writes to its sockets
+    loop = asyncio.get_running_loop()
+    queue = WebSocketDataQueue(ResponseHandler(loop), 1 << 30, loop=loop)
+    reader = WebSocketReader(queue, 0, False, True)
+    payloads = [bytes([n % 251]) * n for n in (0, 1, 125, 126, 65535, 65536, 200_000)]
+    stream = b"".join(ws_frame(p) for p in payloads)
+    for i in range(0, len(stream), 4096):  # in chunks, as a socket delivers them
+        reader.feed_data(stream[i : i + 4096])
+    got = [await queue.read() for _ in payloads]
+    assert [m.type for m in got] == [WSMsgType.BINARY] * len(payloads)
+    assert [m.data for m in got] == payloads
+    same = payloads[3]
+    assert ws_frame(same) is ws_frame(same)  # one fan-out builds the frame once
+
+
+@pytest.mark.asyncio
+async def test_bots_read_frames_in_the_socket_callback_and_miss_none(server):
+    from clients.client import SessionClient
+
+    await server.server.create_session("s1")
+    mint = server.server.signer.mint
+    sender = SessionClient(server.url, mint("s1", "presenter"))
+    viewer = SessionClient(server.url, mint("s1", "viewer"))
+    got: list[dict] = []
+    viewer.on("ephemeral", got.append)
+    await sender.connect()
+    await viewer.connect()
+    await sender.submit({"type": "chat.post", "text": "hello"})
+    await viewer.wait_seq(sender.seq, timeout=5)
+    for k in range(200):
+        sender.send_ephemeral("pointer", anchor=None, ct=float(k))
+        if k % 50 == 0:
+            await asyncio.sleep(0)
+    async with asyncio.timeout(5):
+        while len(got) < 200:
+            await asyncio.sleep(0.01)
+    stats = viewer.statistics()
+    await sender.close()
+    await viewer.close()
+    assert stats.direct_delivery and sender.statistics().direct_delivery is False  # closed
+    assert [f["ct"] for f in got] == [float(k) for k in range(200)]  # in order, none lost
+    assert stats.eph_received == 200 and stats.ops_applied >= 1
+
+
+@pytest.mark.asyncio
+async def test_client_pings_a_silent_server_and_reconnects(monkeypatch):
+    import msgpack
+    from aiohttp import WSMsgType, web
+
+    import clients.client
+    from clients.client import SessionClient
+
+    monkeypatch.setattr(clients.client, "HEARTBEAT", 0.2)
+    seen: list[list[str]] = []
+
+    async def silent(request: web.Request) -> web.WebSocketResponse:
+        ws = web.WebSocketResponse()
+        await ws.prepare(request)
+        frames: list[str] = []
+        seen.append(frames)
+        async for msg in ws:  # never answers: a server that hangs after the handshake
+            if msg.type == WSMsgType.BINARY:
+                frames.append(msgpack.unpackb(msg.data)["t"])
+        return ws
+
+    app = web.Application()
+    app.router.add_get("/ws", silent)
+    runner = web.AppRunner(app)
+    await runner.setup()
+    site = web.TCPSite(runner, "127.0.0.1", 0)
+    await site.start()
+    port = runner.addresses[0][1]
+    client = SessionClient(f"http://127.0.0.1:{port}", "t", backoff_base=0.01)
+    try:
+        with pytest.raises(TimeoutError):
+            await client.connect(timeout=1.0)
+        # hello, then a ping after HEARTBEAT s of silence, then the client gave up on the
+        # connection after HEARTBEAT / 2 more and connected again
+        assert len(seen) >= 2 and seen[0] == ["hello", "ping"], seen
+        assert client.statistics().reconnects >= 1
+    finally:
+        await client.close()
+        await runner.cleanup()
 
 
 # -- metrics --------------------------------------------------------------------------------

@@ -74,7 +74,9 @@ class Histogram:
     __slots__ = ("clamped", "count", "counts", "max_us", "min_us", "sum_us")
 
     def __init__(self) -> None:
-        self.counts = np.zeros(N_BUCKETS, dtype=np.int64)
+        # A list, not an array: bots record one value per received frame, and a list item
+        # update costs a fraction of a numpy scalar one. The readers convert it once.
+        self.counts: list[int] = [0] * N_BUCKETS
         self.count = 0
         self.sum_us = 0
         self.min_us: int | None = None
@@ -84,10 +86,15 @@ class Histogram:
     def record(self, seconds: float) -> None:
         """Count one value in seconds; negatives count as 0 (below the clock's resolution)."""
         us = int(seconds * 1e6 + 0.5) if seconds > 0 else 0
-        if us >= _MAX_US:
-            us = _MAX_US - 1
-            self.clamped += 1
-        self.counts[bucket_index(us)] += 1
+        if us < _EXACT:
+            index = us
+        else:
+            if us >= _MAX_US:
+                us = _MAX_US - 1
+                self.clamped += 1
+            shift = us.bit_length() - SUB_BITS - 1  # bucket_index, inlined (hot path)
+            index = (shift + 1) * _HALF + (us >> shift) - _HALF
+        self.counts[index] += 1
         self.count += 1
         self.sum_us += us
         if us > self.max_us:
@@ -97,7 +104,7 @@ class Histogram:
 
     def merge(self, other: Histogram) -> Histogram:
         """Add another histogram's counts to this one; returns self."""
-        self.counts += other.counts
+        self.counts = (np.asarray(self.counts) + np.asarray(other.counts)).tolist()
         self.count += other.count
         self.sum_us += other.sum_us
         self.max_us = max(self.max_us, other.max_us)
@@ -113,14 +120,14 @@ class Histogram:
         if self.count == 0:
             return None
         rank = max(1, math.ceil(q / 100.0 * self.count))
-        index = int(np.searchsorted(np.cumsum(self.counts), rank))
+        index = int(np.searchsorted(np.cumsum(np.asarray(self.counts)), rank))
         return min(bucket_bounds(index)[1], self.max_us) / 1e3
 
     def summary(self) -> dict:
         """``{count, p50, p90, p99, p999, max, min, mean}`` in ms (values None when empty)."""
         out: dict = {"count": self.count}
         if self.count:
-            cumulative = np.cumsum(self.counts)
+            cumulative = np.cumsum(np.asarray(self.counts))
             for name, q in PERCENTILES:
                 rank = max(1, math.ceil(q / 100.0 * self.count))
                 index = int(np.searchsorted(cumulative, rank))
@@ -134,15 +141,15 @@ class Histogram:
 
     def buckets(self) -> tuple[np.ndarray, np.ndarray]:
         """(lower bound in ms, count) of every non-empty bucket, for plotting."""
-        nonzero = np.flatnonzero(self.counts)
+        counts = np.asarray(self.counts, dtype=np.int64)
+        nonzero = np.flatnonzero(counts)
         lows = np.array([bucket_bounds(int(i))[0] for i in nonzero], dtype=np.float64) / 1e3
-        return lows, self.counts[nonzero].copy()
+        return lows, counts[nonzero]
 
     def to_dict(self) -> dict:
         """A JSON/pickle-friendly form; :meth:`from_dict` restores it exactly."""
-        nonzero = np.flatnonzero(self.counts)
         return {
-            "buckets": [[int(i), int(self.counts[i])] for i in nonzero],
+            "buckets": [[i, c] for i, c in enumerate(self.counts) if c],
             "count": self.count,
             "sum_us": self.sum_us,
             "min_us": self.min_us,
@@ -156,13 +163,13 @@ class Histogram:
         for index, count in data["buckets"]:
             if not 0 <= index < N_BUCKETS or count < 0:
                 raise ValueError(f"bucket [{index}, {count}] is outside the histogram")
-            hist.counts[index] = count
+            hist.counts[index] = int(count)
         hist.count = int(data["count"])
         hist.sum_us = int(data["sum_us"])
         hist.min_us = data["min_us"]
         hist.max_us = int(data["max_us"])
         hist.clamped = int(data["clamped"])
-        if int(hist.counts.sum()) != hist.count:
+        if sum(hist.counts) != hist.count:
             raise ValueError(f"count={hist.count} does not match the bucket total")
         return hist
 
@@ -237,6 +244,16 @@ def process_cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / _TICKS
 
 
+def process_run_delay_seconds(pid: int) -> float | None:
+    """Seconds the main thread of a local process has spent runnable but waiting for a CPU
+    (``/proc/<pid>/schedstat``; None if gone or not Linux): time other processes on its core
+    took, which every latency measured in that process includes."""
+    try:
+        return int(Path(f"/proc/{pid}/schedstat").read_text().split()[1]) / 1e9
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 @dataclass(frozen=True, slots=True)
 class CpuSummary:
     """CPU use of one or more processes over a run, in percent of one core."""
@@ -246,6 +263,7 @@ class CpuSummary:
     mean: float  # 100 * seconds / wall
     peak: float  # the busiest sampling interval
     over_90_s: float  # wall seconds spent in intervals above 90 %
+    waited: float | None = None  # seconds runnable but waiting for a CPU (other processes)
 
     def to_dict(self) -> dict:
         return {
@@ -254,6 +272,12 @@ class CpuSummary:
             "mean_pct": round(self.mean, 1),
             "peak_pct": round(self.peak, 1),
             "over_90_s": round(self.over_90_s, 1),
+            "waited_s": None if self.waited is None else round(self.waited, 3),
+            "waited_pct": (
+                None
+                if self.waited is None or self.wall <= 0
+                else round(100 * self.waited / self.wall, 1)
+            ),
         }
 
 
@@ -267,6 +291,7 @@ class CpuSampler:
     def __init__(self, pids: Iterable[int]) -> None:
         self.pids = tuple(pids)
         self.samples: list[tuple[float, float]] = []
+        self.waits: list[float | None] = []  # run-queue wait of the pids, with each sample
 
     def _total(self) -> float | None:
         total = 0.0
@@ -284,6 +309,8 @@ class CpuSampler:
             return None
         now = CLOCK.now()
         self.samples.append((now, cpu))
+        waits = [process_run_delay_seconds(pid) for pid in self.pids]
+        self.waits.append(None if None in waits else sum(w for w in waits if w is not None))
         if len(self.samples) < 2:
             return None
         (t0, c0), (t1, c1) = self.samples[-2], self.samples[-1]
@@ -293,9 +320,11 @@ class CpuSampler:
         """Totals over the samples taken in [since, until] on CLOCK (None with fewer than two)."""
         lo = -math.inf if since is None else since
         hi = math.inf if until is None else until
-        window = [s for s in self.samples if lo <= s[0] <= hi]
+        picked = [i for i, s in enumerate(self.samples) if lo <= s[0] <= hi]
+        window = [self.samples[i] for i in picked]
         if len(window) < 2:
             return None
+        first, last = self.waits[picked[0]], self.waits[picked[-1]]
         times = np.array([s[0] for s in window])
         cpu = np.array([s[1] for s in window])
         dt = np.diff(times)
@@ -308,4 +337,5 @@ class CpuSampler:
             mean=100.0 * seconds / wall if wall > 0 else 0.0,
             peak=float(pct.max()),
             over_90_s=float(dt[pct > 90.0].sum()),
+            waited=None if first is None or last is None else last - first,
         )

@@ -274,8 +274,9 @@ async def provision(config: RunConfig, minter: Any, sessions: list[str]) -> None
 def quiet_gc():
     """Keep the cyclic garbage collector from pausing the bots mid-measurement.
 
-    Objects alive at the start are frozen (never scanned again) and young collections run
-    500 times less often; scene values and frames are freed by reference counting anyway.
+    Objects alive at the start are frozen (never scanned again), and so are those the joins
+    built, when the load phase starts (:func:`settle_gc`); young collections run 500 times less
+    often; scene values and frames are freed by reference counting anyway.
     """
     threshold = gc.get_threshold()
     gc.freeze()
@@ -285,6 +286,13 @@ def quiet_gc():
     finally:
         gc.set_threshold(*threshold)
         gc.unfreeze()
+
+
+def settle_gc() -> None:
+    """Freeze what the joins built (clients, mirrors, sockets), at the start of the load phase:
+    it lives until the end of the run, and a full collection that scans it stalls every bot
+    for tens of milliseconds with 1,000 clients. Undone by :func:`quiet_gc` at the end."""
+    gc.freeze()
 
 
 def raise_fd_limit(needed: int) -> tuple[int, int]:
@@ -315,6 +323,7 @@ class LocalBarrier:
             self._start = asyncio.get_running_loop().create_future()
         self._arrived += 1
         if self._arrived == self.parties:
+            settle_gc()
             start = await self._on_ready() if self._on_ready is not None else CLOCK.now()
             self._start.set_result(start)
         return await asyncio.shield(self._start)
@@ -674,6 +683,7 @@ class _PipeBarrier:
             self._start = asyncio.get_running_loop().create_future()
         self._arrived += 1
         if self._arrived == self.parties:
+            settle_gc()
             self.events.send(("joined", None))
             kind, value = await asyncio.to_thread(self.commands.recv)
             assert kind == "start", kind

@@ -274,8 +274,18 @@ async def slow_reader(run: SessionRun) -> None:
 
 
 async def _watch_connection(run: SessionRun, client: str, proxy: ThrottledProxy, info: dict):
-    """Sample the server's statistics of one connection every second into ``info``."""
-    info.update(queue_peak=0, in_flight_peak=0, memory_peak=0, resyncs=0, samples=0)
+    """Sample the server's statistics of one connection every second into ``info``: its send
+    queue, asyncio's write buffer and the kernel's send queue (what the slow client costs the
+    server), the socket's SO_SNDBUF, and the bytes written that the link has not taken yet."""
+    info.update(
+        queue_peak=0,
+        transport_peak=0,
+        kernel_peak=0,
+        in_flight_peak=0,
+        memory_peak=0,
+        resyncs=0,
+        samples=0,
+    )
     while True:
         await asyncio.sleep(1.0)
         stats = await run.server_stats()
@@ -285,13 +295,18 @@ async def _watch_connection(run: SessionRun, client: str, proxy: ThrottledProxy,
         if conn is None:
             continue
         info["send_queue_limit"] = stats["limits"]["send_queue_bytes"]
+        info["socket_send_buffer"] = conn["socket_send_buffer"]
         info["samples"] += 1
         info["queue_peak"] = max(info["queue_peak"], conn["peak_queued_bytes"])
-        # Sent by the server's writer but not yet read through the link: transport and kernel
-        # socket buffers, memory the slow client costs outside the server's own queue.
+        transport = conn["transport_buffered_bytes"] or 0
+        kernel = conn["socket_unsent_bytes"] or 0
+        info["transport_peak"] = max(info["transport_peak"], transport)
+        info["kernel_peak"] = max(info["kernel_peak"], kernel)
+        info["memory_peak"] = max(info["memory_peak"], conn["queued_bytes"] + transport + kernel)
+        # Written by the server but not yet read through the link: the two buffers above plus
+        # the proxy's own (small) ones.
         in_flight = conn["bytes_out"] - proxy.largest_down
         info["in_flight_peak"] = max(info["in_flight_peak"], in_flight)
-        info["memory_peak"] = max(info["memory_peak"], in_flight + conn["queued_bytes"])
         info["resyncs"] = conn["resyncs"]
 
 
