@@ -177,12 +177,14 @@ class LatticeSurface:
     def tessellate(self, n: int, *, dtype: type = np.float64) -> TriangleMesh:
         """Watertight triangle mesh at tessellation number n >= 1 (2 n^2 triangles per patch).
 
-        ``dtype=np.float32`` computes and returns single precision (about 2.4x faster, ~1e-7
+        ``dtype=np.float32`` computes and returns single precision (about 2x faster, ~1e-7
         relative error): enough for rendering; float64 (default) is the reference.
 
-        Positions and du, dv come from dense products of the plan's stacked Gregory basis with
-        the control points; normals are du x dv, the exact M1-face normal at sub-patch corners,
-        and the offset rule where du x dv vanishes.
+        Positions and du, dv come from dense products of the plan's Gregory bases with the
+        control points: the inner samples patch-major, straight into the output, and the rim
+        (sides and corners, shared between patches) gathered from a sample-major product.
+        Normals are du x dv, the exact M1-face normal at sub-patch corners where du x dv is
+        weak, and the offset rule where it vanishes.
         """
         plan = self.plan(n)
         dtype = np.dtype(dtype)
