@@ -26,18 +26,7 @@ _stencils_lock = threading.Lock()
 class _CachedStencil:
     stencil: RoundingStencil
     plans: dict[int, TessellationPlan] = field(default_factory=dict)
-    controls: dict[str, sp.csr_matrix] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def control_as(self, dtype: np.dtype) -> sp.csr_matrix:
-        """The control stencil in ``dtype`` (float64 as built; others converted once)."""
-        if dtype == self.stencil.control.dtype:
-            return self.stencil.control
-        with self.lock:
-            converted = self.controls.get(dtype.str)
-            if converted is None:
-                converted = self.controls[dtype.str] = self.stencil.control.astype(dtype)
-            return converted
 
     def plan(self, n: int) -> TessellationPlan:
         with self.lock:
@@ -141,20 +130,21 @@ class LatticeSurface:
     def _control_by_patch(self, dtype: np.dtype) -> np.ndarray:
         """(3, P, 20): control points, one contiguous (patch, slot) block per coordinate.
 
-        Single precision multiplies the stencil in single precision: half the memory traffic,
-        the same ~1e-7 relative error as rounding the double result.
+        Always multiplied in double precision (scipy's single-precision sparse product is the
+        slower one), then converted.
         """
         cache = self.__dict__.setdefault("_controls_by_dtype", {})
-        if dtype.str not in cache:
-            stencil = self._cached.control_as(dtype)
-            flat = stencil @ self.mesh.vertices.astype(dtype, copy=False)
-            cache[dtype.str] = np.ascontiguousarray(flat.T).reshape(3, self.n_patches, 20)
-        return cache[dtype.str]
+        if dtype not in cache:
+            if _FLOAT64 not in cache:
+                flat = self.stencil.control @ self.mesh.vertices
+                cache[_FLOAT64] = np.ascontiguousarray(flat.T).reshape(3, self.n_patches, 20)
+            cache[dtype] = cache[_FLOAT64].astype(dtype, copy=False)
+        return cache[dtype]
 
     @cached_property
     def control_points(self) -> np.ndarray:
         """(P, 20, 3) Gregory control points of every sub-patch."""
-        return self._control_by_patch(np.dtype(np.float64)).transpose(1, 2, 0)
+        return self._control_by_patch(_FLOAT64).transpose(1, 2, 0)
 
     @cached_property
     def vertex_points(self) -> np.ndarray:
@@ -431,6 +421,7 @@ class LatticeSurface:
 #: degenerate whatever their direction: where both derivatives vanish exactly (a weight-0
 #: corner collapses a V-face to a point) round-off would otherwise pick the normal.
 _FRAME_FLOOR = 1e-9
+_FLOAT64 = np.dtype(np.float64)
 
 
 _INNER_CHUNK_SAMPLES = 16384
