@@ -7,8 +7,9 @@ distances, relative to the input's bounding-box diagonal):
 * Draco on the dense mesh: DracoPy, compression level 10, quantisation 7..14 bits;
 * QEM + Draco: fast-simplification at 50..99 % reduction, then Draco as above;
 * Lattice: ``convert_with_report`` at several tolerances; the .lat bytes; its surface
-  tessellated at n = 8. Then, at each RMS budget where no Lattice entry has the best Draco-based
-  entry's Hausdorff distance, a conversion asked for both (``tolerance`` and ``hausdorff``).
+  tessellated at n = 8. Then, at each RMS budget where the cheapest Lattice entry misses the
+  best Draco-based entry's Hausdorff distance, a conversion asked for both (``tolerance`` and
+  ``hausdorff``).
 
 Prints a table of the fewest bytes each reaches at RMS budgets of 0.1 %, 0.05 % and 0.02 % of the
 diagonal, the Lattice entry additionally required to have a Hausdorff distance no worse than the
@@ -111,11 +112,13 @@ def _bench_mesh(path: Path, n_samples: int) -> dict:
         )
         points += _draco_points(qv, qf, ref, query, f"qem{int(reduction * 100)}+draco", n_samples)
     points += [_lattice_point(v, f, tol, None, n_samples) for tol in TOLERANCES]
-    # At every budget where no Lattice entry has the best Draco-based entry's Hausdorff
-    # distance, the conversion is asked for both bounds.
+    # At every budget where the cheapest Lattice entry within it misses the best Draco-based
+    # entry's Hausdorff distance, the conversion is asked for both bounds (which can cost less
+    # than the tighter tolerance that happens to meet both).
     for budget in BUDGETS:
         anchor = best_at(points, budget)
-        if anchor and best_at(points, budget, anchor["hausdorff"], lattice=True) is None:
+        cheapest = best_at(points, budget, lattice=True)
+        if anchor and cheapest and cheapest["hausdorff"] > anchor["hausdorff"]:
             points.append(_lattice_point(v, f, budget, anchor["hausdorff"], n_samples))
     print(
         f"[bench] {path.name} done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True
