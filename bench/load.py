@@ -20,6 +20,23 @@ Rows (issue 8 targets):
 - slow-50: a 50-client session where one client's link reads 10 KB/s from half way: the
   others' p99 moves by <= 10 %, its memory at the server stays bounded, it converges after.
 
+How slow-50 compares the others' p99 with and without the slow reader: within one run, the
+same 49 bots under the same load (the conference plus a sculptor streaming large lattice
+edits), in two phases of the load: ``before`` (from 2 s, leaving out the start, when every behaviour
+starts at once, to half way; the slow reader reads at full speed) and ``during`` (half way to
+the end; its link reads 10 KB/s, its send queue at the server fills, is dropped and it is
+moved to resync). 60 s of load, so each phase holds about 850 drag frames, 42,000 samples: a
+p99 over one frame's 49 receivers moves in steps of 49 samples, and shorter phases let a
+single slow second decide it. The slow reader and its throttling proxy run in a process of
+their own at SCHED_IDLE priority on the bot core (clients/bots/isolated.py): what its client
+does (the backlog it reads when the link recovers) never delays the others' receive time
+stamps, and the CPU it used is reported; frames it sends itself (a pointer a second, stamped
+in that idle process) are kept apart (``from_slow_fanout``). What it costs the server (its
+queue, the resync snapshot built on the server's loop) is on the server's core and stays in
+the others' latency. The report's ``bot_timeline`` and ``bot_cpu_timeline`` (the bot loop's
+worst lag, collector pauses and bot CPU per second) tell where an outlier came from: a second
+where the bot core did the same work at twice its usual CPU is the host, not the server.
+
 Prints one table per row pair, the ratio of our p99 to the relay's, and writes PNG histograms
 (server and relay overlaid) to --out. Bot-side CPU and event-loop lag are reported: when the
 bot process saturates its core, latencies include bot-side delay, and the table says so.
@@ -68,7 +85,7 @@ ROWS = (
     # one core of Python bots busy; this row shows the server when the bots have headroom.
     Row("rooms-1000-10hz", "conference", 1000, 50, 20.0, "fan-out p99 <= 50 ms", {"drag_hz": 10.0}),
     Row("storm-500", "reconnect-storm", 500, 10, 20.0, "all resumed <= 10 s, no gaps/dups"),
-    Row("slow-50", "slow-reader", 50, 1, 40.0, "others' p99 +<= 10 %, bounded, converges"),
+    Row("slow-50", "slow-reader", 50, 1, 60.0, "others' p99 +<= 10 %, bounded, converges"),
 )
 QUICK = {
     "conf-50": 20,
@@ -238,8 +255,9 @@ def verdicts(rows: list[tuple[Row, dict]]) -> str:
                 f"its memory at the server peaked at {s.get('memory_peak')} B (queue "
                 f"{queue} B of {s.get('send_queue_limit')}, asyncio {s.get('transport_peak')} B, "
                 f"kernel {s.get('kernel_peak')} B), within queue peak + SO_SNDBUF {sndbuf} B "
-                f"(+ asyncio) = {bound} B; resyncs {s.get('resyncs')}, "
-                f"caught up in {s.get('catchup_s')} s"
+                f"(+ asyncio) = {bound} B; resyncs {s.get('resyncs')} (at {s.get('resync_at')} s), "
+                f"caught up in {s.get('catchup_s')} s; its own process ({s.get('process')}) "
+                f"used {(s.get('process_cpu') or {}).get('mean_pct')} % of a core while throttled"
                 if change is not None
                 else str(s)
             )

@@ -26,6 +26,7 @@ from clients.bots.metrics import (
     bucket_bounds,
     bucket_index,
     process_cpu_seconds,
+    process_page_faults,
 )
 from clients.bots.runner import DataDirMinter, LocalBarrier, converge
 from clients.bots.throttle import ThrottledProxy
@@ -82,6 +83,12 @@ async def test_conference_converges_with_sane_metrics(server):
     assert 200 <= report["fanout_ms"]["count"] <= 2 * 30 * 2.0 * 4
     assert report["server_cpu"]["cpu_s"] > 0 and report["bot_cpu"] is not None
     assert outcome.metrics.histograms["fanout"].count == report["fanout_ms"]["count"]
+    # the bot process's timeline: the worst loop lag of each second of the 1.5 s load phase
+    (timeline,) = report["bot_timeline"]
+    assert len(timeline["lag_max_ms"]) == 2 and max(timeline["lag_max_ms"]) > 0
+    assert all(len(p) == 3 and p[2] >= 2.0 for p in timeline["gc_pauses"])
+    cpu = report["bot_cpu_timeline"]
+    assert cpu and all(pct >= 0 and minor >= 0 and major >= 0 for _, pct, minor, major in cpu)
 
 
 @pytest.mark.asyncio
@@ -128,6 +135,42 @@ async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_pat
     assert slow["memory_peak"] <= slow["queue_peak"] + slow["transport_peak"] + slow["kernel_peak"]
     assert slow["catchup_s"] is not None and slow["catchup_s"] < 30  # converged afterwards
     assert slow["others_fanout_p99_ms"][0] is not None
+    # It ran in a process of its own, at idle priority; its measurements came back.
+    assert slow["process"] in ("SCHED_IDLE", "nice 19"), slow
+    assert slow["process_cpu"]["cpu_s"] is not None and slow["process_cpu"]["wall_s"] > 0
+    assert report["op_slow_fanout_ms"]["count"] > 0 and report["slow_fanout_ms"]["count"] > 0
+    # its pointer frames (one a second) are kept out of the others' fan-out
+    assert report["from_slow_fanout_ms"]["count"] >= 3 * 2, report["from_slow_fanout_ms"]
+    assert len(slow["resync_at"]) <= slow["resyncs"]  # seen by the 1 s samples, or at the end
+
+
+@pytest.mark.asyncio
+async def test_isolated_bot_runs_idle_answers_calls_and_reports(server):
+    from clients.bots.isolated import IsolatedBot, IsolatedSpec
+
+    minter = DataDirMinter(server.server.data_dir)
+    await minter.create_session("iso")
+    token = await minter.token("iso", "viewer", "v1", "viewer")
+    bot = IsolatedBot(0, "viewer", IsolatedSpec(server.url, token, "v1.0001", 1.0, throttled=False))
+    assert await bot.start(), bot.join_error
+    try:
+        if hasattr(os, "SCHED_IDLE"):
+            assert os.sched_getscheduler(bot.pid) == os.SCHED_IDLE
+        with pytest.raises(RuntimeError, match="no call named 'nope'"):
+            await bot.call("nope")
+        with pytest.raises(RuntimeError, match="no throttled link"):
+            await bot.call("rate", 1000.0)
+        state = await bot.call("reach", 0, 1.0)
+        assert state["participant"] == "v1" and state["seq"] >= 0 and len(state["hash"]) == 64
+        with pytest.raises(TimeoutError):  # an unreachable seq: the call's own timeout
+            await bot.call("reach", 10**9, 5.0, timeout=0.2)
+    finally:
+        final = await bot.finish()
+    assert final["connected"] and final["duplicates"] == 0 and final["statistics"]["gaps"] == 0
+    assert final["policy"] == bot.policy and not bot._process.is_alive()
+    assert await bot.finish() is final
+    with pytest.raises(ConnectionError):
+        await bot.call("link")
 
 
 @pytest.mark.asyncio
@@ -275,6 +318,7 @@ def test_report_fails_loudly_on_divergence():
         "snapshots": 0,
         "reconnects": 0,
         "offline": [],
+        "timeline": {"lag_max_ms": [], "gc_pauses": []},
     }
     report = build_report(cfg, Recorder(), [part], None, _Watch(None, CpuSampler([])), None, 1.0)
     assert report["converged"] is False and report["passed"] is False
@@ -564,6 +608,9 @@ def test_cpu_sampler_reads_proc():
     summary = sampler.summary()
     assert summary.seconds >= 0.1 and summary.peak >= summary.mean > 0
     assert process_cpu_seconds(2**22 + 12345) is None
+    minor, major = process_page_faults(os.getpid())
+    assert minor > 0 and major >= 0 and process_page_faults(2**22 + 12345) is None
+    assert len(sampler.faults) == len(sampler.samples)
     assert CpuSampler([2**22 + 12345]).sample() is None
 
 

@@ -24,6 +24,7 @@ from typing import Any, Protocol
 
 import aiohttp
 
+from clients.bots.isolated import IsolatedBot, IsolatedSpec
 from clients.bots.metrics import CLOCK, Recorder
 from clients.client import ClientRejected, SessionClient, WouldBlock
 from session.ops import OpRejected
@@ -43,6 +44,8 @@ class Options:
         ``sculpt_hz``), the stream a slow reader cannot keep up with.
     slow_rate: bytes per second of the slow reader's link.
     slow_at: fraction of the load phase after which the slow reader's link slows down.
+    phase_warmup: seconds at the start of the load phase that the slow reader's ``@before``
+        phase leaves out (every behaviour starts at once then; at most half that phase).
     join_concurrency: joins in flight at once (join-storm ignores it: everyone at once).
     storm_at: fraction of the load phase at which reconnect-storm cuts every connection.
     settle_timeout: seconds to wait at the end for acks and for every mirror to catch up.
@@ -58,6 +61,7 @@ class Options:
     sculpt_vertices: int = 150
     slow_rate: float = 10_000.0
     slow_at: float = 0.5
+    phase_warmup: float = 0.0
     join_concurrency: int = 50
     storm_at: float = 1 / 3
     settle_timeout: float = 30.0
@@ -74,6 +78,7 @@ class Options:
             ("sculpt_vertices", self.sculpt_vertices >= 1),
             ("slow_rate", self.slow_rate > 0),
             ("slow_at", 0 <= self.slow_at < 1),
+            ("phase_warmup", self.phase_warmup >= 0),
             ("join_concurrency", self.join_concurrency >= 1),
             ("storm_at", 0 < self.storm_at < 1),
             ("settle_timeout", self.settle_timeout > 0),
@@ -151,7 +156,9 @@ class Bot:
     def _on_ephemeral(self, frame: dict) -> None:
         ct = frame.get("ct")
         if isinstance(ct, float):
-            self.metrics.record(self.fanout, CLOCK.now() - ct)
+            apart = self.run.apart_senders
+            name = apart.get(frame.get("by"), self.fanout) if apart else self.fanout
+            self.metrics.record(name, CLOCK.now() - ct)
 
     def _on_op(self, record: dict, scene: Any) -> None:
         client = record.get("client")
@@ -269,8 +276,11 @@ class SessionRun:
         session: session id; index: its number in the run; size: bots to create in it.
         options: scenario knobs; metrics: the process's recorder; rng: seeded per session.
         sent: (client id, cseq) -> send time of every durable op sent in this session.
-        bots: every bot joined so far. ``start`` and ``deadline`` (on CLOCK) are set by
-        :meth:`begin`.
+        bots: every bot joined so far in this process; isolated: those joined in a process of
+        their own (:meth:`join_isolated`); apart_senders: participant -> the metric name under
+        which the others record the fan-out of the ephemeral frames it sends (an isolated bot's
+        frames are stamped in its idle-priority process: ``from_<its fanout>``, not ``fanout``).
+        ``start`` and ``deadline`` (on CLOCK) are set by :meth:`begin`.
     """
 
     def __init__(
@@ -301,6 +311,8 @@ class SessionRun:
         self._barrier = barrier
         self.sent: dict[tuple[str, int], float] = {}
         self.bots: list[Bot] = []
+        self.isolated: list[IsolatedBot] = []
+        self.apart_senders: dict[str, str] = {}
         self.start: float | None = None
         self.deadline: float | None = None
         self.report: dict[str, Any] = {}  # scenario-specific results, merged into the run report
@@ -335,6 +347,35 @@ class SessionRun:
             await bot.client.close()
             return None
         self.bots.append(bot)
+        self._joined += 1
+        return bot
+
+    async def join_isolated(
+        self, index: int, role: str, *, throttled: bool, fanout: str = "slow_fanout"
+    ) -> IsolatedBot | None:
+        """Create and connect one bot in a child process of its own (see
+        :mod:`clients.bots.isolated`), behind a throttled link if ``throttled``; None if it
+        could not join (the error is counted). The runner checks its convergence and merges its
+        measurements like those of :attr:`bots`."""
+        participant = f"b{index:04d}"
+        token = await self.minter.token(self.session, role, participant, f"{role} bot {index}")
+        spec = IsolatedSpec(
+            url=self.url,
+            token=token,
+            client_id=f"{participant}.{self.rng.getrandbits(32):08x}",
+            seed=self.rng.random(),
+            fanout=fanout,
+            throttled=throttled,
+        )
+        bot = IsolatedBot(index, role, spec)
+        self.apart_senders[participant] = f"from_{fanout}"
+        if not await bot.start():
+            self.metrics.error(bot.join_error or "join_failed")
+            await bot.finish()
+            return None
+        self.isolated.append(bot)
+        assert bot.join_seconds is not None
+        self.metrics.record("join", bot.join_seconds)
         self._joined += 1
         return bot
 

@@ -32,6 +32,7 @@ _OPTION_FLAGS = (
     ("--sculpt-hz", float, "lattice edits per second of a sculptor (default 10; slow-reader: 20)"),
     ("--slow-rate", float, "bytes/s of the slow reader's link (default 10000)"),
     ("--slow-at", float, "fraction of the load after which the link slows (default 0.5)"),
+    ("--phase-warmup", float, "seconds the slow reader's @before phase leaves out (default 2)"),
     ("--join-concurrency", int, "joins in flight at once (default 50)"),
     ("--settle-timeout", float, "seconds to wait for acks and convergence (default 30)"),
     ("--catchup-timeout", float, "extra seconds the slow reader gets to converge (default 60)"),

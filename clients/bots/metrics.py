@@ -244,6 +244,18 @@ def process_cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / _TICKS
 
 
+def process_page_faults(pid: int) -> tuple[int, int] | None:
+    """(minor, major) page faults of a local process so far (``/proc/<pid>/stat``; None if
+    gone): a burst of them while the load is unchanged means the kernel took the process's
+    pages away (reclaim), which slows it however idle its core is."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2 :].split()
+    return int(fields[7]), int(fields[9])
+
+
 def process_run_delay_seconds(pid: int) -> float | None:
     """Seconds the main thread of a local process has spent runnable but waiting for a CPU
     (``/proc/<pid>/schedstat``; None if gone or not Linux): time other processes on its core
@@ -292,6 +304,7 @@ class CpuSampler:
         self.pids = tuple(pids)
         self.samples: list[tuple[float, float]] = []
         self.waits: list[float | None] = []  # run-queue wait of the pids, with each sample
+        self.faults: list[tuple[int, int] | None] = []  # (minor, major) page faults, likewise
 
     def _total(self) -> float | None:
         total = 0.0
@@ -311,6 +324,13 @@ class CpuSampler:
         self.samples.append((now, cpu))
         waits = [process_run_delay_seconds(pid) for pid in self.pids]
         self.waits.append(None if None in waits else sum(w for w in waits if w is not None))
+        faults = [process_page_faults(pid) for pid in self.pids]
+        known = [f for f in faults if f is not None]
+        self.faults.append(
+            None
+            if len(known) < len(faults)
+            else (sum(f[0] for f in known), sum(f[1] for f in known))
+        )
         if len(self.samples) < 2:
             return None
         (t0, c0), (t1, c1) = self.samples[-2], self.samples[-1]

@@ -28,7 +28,10 @@ def build_report(
     (ephemeral frames, sender's send to each other bot's receive), ``op_fanout_ms`` (durable
     ops, the same), ``ack_ms``, ``join_ms``, ``resume_ms``, ``loop_lag_ms`` (how late the
     bots' event loop ran; high values mean the bots, not the server, added latency), and any
-    other recorded histogram (``slow_fanout_ms``). ``phases`` holds the histograms recorded
+    other recorded histogram (``slow_fanout_ms``). ``bot_timeline`` has, per bot process, the
+    worst loop lag of each second of the load phase and its collector pauses (``[s, generation,
+    ms]``), and ``bot_cpu_timeline`` the bot processes' CPU over the load phase (``[s, %]``), to
+    place an outlier in time. ``phases`` holds the histograms recorded
     per scenario phase. ``converged`` is True when every bot's scene hash equals the server's
     (None against a relay); ``passed`` is False when it is not, or when a bot saw a gap, a
     duplicate or an unexpected error, when a reconnect-storm bot did not resume, or when an
@@ -91,6 +94,10 @@ def build_report(
         "bots_in": total["bytes_in"],
         "server_out": sum(c["bytes_out"] for c in connections) if stats else None,
     }
+    # One timeline per bot process: the worst loop lag of each second, the collector's pauses;
+    # and the bot processes' CPU (% of a core) over each sampling interval of the load phase.
+    report["bot_timeline"] = [r["timeline"] for r in results]
+    report["bot_cpu_timeline"] = _cpu_timeline(watch)
     report["server_pid"] = server_pid
     server = watch.server.summary(watch.load_start, watch.load_end) if watch.server else None
     bots = watch.bots.summary(watch.load_start, watch.load_end)
@@ -132,6 +139,33 @@ def build_report(
     report["failures"] = failures
     report["passed"] = not failures
     return report
+
+
+def _cpu_timeline(watch: _Watch) -> list[list]:
+    """[[s into the load phase, CPU % of one core, minor faults, major faults], ...] of the bot
+    processes, one per sampling interval (faults None when unknown). A saturated interval with
+    an unchanged load points at the host or the kernel (e.g. page reclaim), not the server."""
+    if watch.load_start is None:
+        return []
+    end = watch.load_end if watch.load_end is not None else float("inf")
+    samples, faults = watch.bots.samples, watch.bots.faults
+    out = []
+    for i in range(1, len(samples)):
+        (t0, c0), (t1, c1) = samples[i - 1], samples[i]
+        if t0 >= watch.load_start and t1 <= end and t1 > t0:
+            f0, f1 = faults[i - 1], faults[i]
+            minor, major = (
+                (None, None) if f0 is None or f1 is None else (f1[0] - f0[0], f1[1] - f0[1])
+            )
+            out.append(
+                [
+                    round(t1 - watch.load_start, 1),
+                    round(100 * (c1 - c0) / (t1 - t0), 1),
+                    minor,
+                    major,
+                ]
+            )
+    return out
 
 
 def converged_seconds(results: list[dict]) -> dict[str, float]:

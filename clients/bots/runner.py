@@ -28,7 +28,7 @@ import resource
 import secrets
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -36,6 +36,7 @@ from urllib.parse import urlsplit
 import aiohttp
 
 from clients.bots.bot import Barrier, Bot, Options, SessionRun, server_stats
+from clients.bots.isolated import CALL_TIMEOUT, IsolatedBot
 from clients.bots.metrics import CLOCK, CpuSampler, Histogram, Recorder
 from clients.bots.report import build_report
 from clients.bots.scenarios import SCENARIOS, setup_ops
@@ -45,6 +46,7 @@ TARGETS = ("server", "relay")
 PROGRESS_EVERY = 0.5  # seconds between progress reports
 SETUP_CONCURRENCY = 10  # sessions set up at once before the run
 LAG_EVERY = 0.05  # seconds between event-loop lag probes
+GC_PAUSE_KEPT = 0.002  # collector pauses at least this long (s) go into the bots' timeline
 
 
 class RunError(Exception):
@@ -358,6 +360,10 @@ class Part:
         self.converged: dict[str, dict] = {}
         self.offline: list[str | None] = []
         self._lag_task: asyncio.Task | None = None
+        # lag_max_ms: the worst loop lag of each second of the load phase; gc_pauses: [s into
+        # the load phase, generation, ms] of each collection of GC_PAUSE_KEPT or more.
+        self.timeline: dict[str, list] = {"lag_max_ms": [], "gc_pauses": []}
+        self._gc_started = 0.0
 
     async def load(self) -> None:
         """Run the scenario in every session until the end of the load phase."""
@@ -375,12 +381,35 @@ class Part:
 
     async def _probe_lag(self) -> None:
         # How late the event loop wakes a sleeper: above a few ms, the bots themselves add
-        # latency to every measurement (a saturated bot process).
-        while True:
-            due = CLOCK.now() + LAG_EVERY
-            await asyncio.sleep(LAG_EVERY)
-            if self._phase() == "load":
-                self.metrics.record("loop_lag", CLOCK.now() - due)
+        # latency to every measurement (a saturated bot process). The worst lag of every second
+        # and the collector's pauses are kept as a timeline, to tell when an outlier happened.
+        gc.callbacks.append(self._gc_pause)
+        try:
+            while True:
+                due = CLOCK.now() + LAG_EVERY
+                await asyncio.sleep(LAG_EVERY)
+                if self._phase() == "load":
+                    lag = CLOCK.now() - due
+                    self.metrics.record("loop_lag", lag)
+                    start = min(run.start for run in self.runs if run.start is not None)
+                    second = int(CLOCK.now() - start)
+                    worst = self.timeline["lag_max_ms"]
+                    worst.extend([0.0] * (second + 1 - len(worst)))
+                    worst[second] = max(worst[second], round(lag * 1e3, 1))
+        finally:
+            gc.callbacks.remove(self._gc_pause)
+
+    def _gc_pause(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._gc_started = CLOCK.now()
+            return
+        pause = CLOCK.now() - self._gc_started
+        starts = [run.start for run in self.runs if run.start is not None]
+        if pause >= GC_PAUSE_KEPT and starts and self._phase() == "load":
+            at = self._gc_started - min(starts)
+            self.timeline["gc_pauses"].append(
+                [round(at, 3), info["generation"], round(pause * 1e3, 1)]
+            )
 
     def _phase(self) -> str:
         if self.phase == "settle":
@@ -405,7 +434,7 @@ class Part:
             self.converged = {run.session: r for run, r in zip(self.runs, results, strict=True)}
 
     def _timeout_for(self, run: SessionRun) -> float:
-        slow = any(b.fanout == "slow_fanout" for b in run.bots)
+        slow = any(b.fanout == "slow_fanout" for b in [*run.bots, *run.isolated])
         o = self.config.options
         return o.settle_timeout + (o.catchup_timeout if slow else 0.0)
 
@@ -416,11 +445,29 @@ class Part:
             b.client.participant for run in self.runs for b in run.bots if not b.client.connected
         ]
         for run in self.runs:
+            finals = await asyncio.gather(*(b.finish() for b in run.isolated))
+            for bot, final in zip(run.isolated, finals, strict=True):
+                self._take_isolated(run, bot, final)
             await asyncio.gather(*(b.client.close() for b in run.bots), return_exceptions=True)
             for closer in run.closers:
                 await closer()
         if isinstance(self.minter, HttpMinter):
             await self.minter.close()
+
+    def _take_isolated(self, run: SessionRun, bot: IsolatedBot, final: dict) -> None:
+        """Merge what an isolated bot measured: its histograms and errors, and the op fan-out
+        of the ops it applied (their send times are in ``run.sent``, in this process)."""
+        if not final.get("connected"):
+            self.offline.append(final.get("participant") or bot.client_id)
+        if "lost" in final:
+            self.metrics.error("isolated_bot_lost")
+            return
+        self.metrics.merge(Recorder.from_dict(final["metrics"]))
+        name = "op_" + bot.fanout
+        for client, cseq, arrived in final["arrivals"]:
+            sent = run.sent.get((client, cseq))
+            if sent is not None:
+                self.metrics.histogram(name).record(arrived - sent)
 
     def progress(self) -> dict:
         online = sum(b.client.connected for run in self.runs for b in run.bots)
@@ -436,21 +483,31 @@ class Part:
     def result(self) -> dict:
         """This process's measurements, in a picklable form."""
         bots = [b for run in self.runs for b in run.bots]
-        stats = [b.client.statistics() for b in bots]
+        stats = [asdict(b.client.statistics()) for b in bots]
+        finals = [b.final or {} for run in self.runs for b in run.isolated]
+        stats += [f["statistics"] for f in finals if f.get("statistics")]
+        duplicates = sum(b.duplicates for b in bots) + sum(f.get("duplicates", 0) for f in finals)
+        total = {
+            key: sum(s[key] for s in stats)
+            for key in (
+                "gaps",
+                "frames_in",
+                "bytes_in",
+                "eph_received",
+                "ops_applied",
+                "snapshots",
+                "reconnects",
+            )
+        }
         return {
             "metrics": self.metrics.to_dict(),
             "sessions": {run.session: run.report for run in self.runs},
             "converged": self.converged,
-            "bots": len(bots),
-            "gaps": sum(s.gaps for s in stats),
-            "duplicates": sum(b.duplicates for b in bots),
-            "frames_in": sum(s.frames_in for s in stats),
-            "bytes_in": sum(s.bytes_in for s in stats),
-            "eph_received": sum(s.eph_received for s in stats),
-            "ops_applied": sum(s.ops_applied for s in stats),
-            "snapshots": sum(s.snapshots for s in stats),
-            "reconnects": sum(s.reconnects for s in stats),
+            "bots": len(bots) + len(finals),
+            "duplicates": duplicates,
+            **total,
             "offline": self.offline,
+            "timeline": self.timeline,
         }
 
 
@@ -476,11 +533,24 @@ async def converge(run: SessionRun, timeout: float) -> dict:
         return out
     done_at: dict[str, float] = {}
 
-    async def reach(bot: Bot, seq: int) -> None:
+    async def reach(bot: Bot, seq: int) -> tuple[str | None, int, str | None]:
+        """(participant, seq, scene hash if at ``seq``) once the bot is at ``seq`` or late."""
         remaining = deadline - CLOCK.now()
         with contextlib.suppress(TimeoutError, ClientRejected):
             await bot.client.wait_seq(seq, timeout=max(0.0, remaining))
             done_at.setdefault(bot.client.participant or "?", CLOCK.now() - started)
+        at = bot.client.seq
+        return bot.client.participant, at, bot.client.scene_hash() if at == seq else None
+
+    async def reach_isolated(bot: IsolatedBot, seq: int) -> tuple[str | None, int, str | None]:
+        remaining = max(0.0, deadline - CLOCK.now())
+        try:
+            got = await bot.call("reach", seq, remaining, timeout=remaining + CALL_TIMEOUT)
+        except (ConnectionError, RuntimeError, TimeoutError):
+            return bot.client_id, -1, None
+        if got["seq"] >= seq:
+            done_at.setdefault(got["participant"] or "?", CLOCK.now() - started)
+        return got["participant"], got["seq"], got["hash"] if got["seq"] == seq else None
 
     for _ in range(10):
         try:
@@ -489,16 +559,14 @@ async def converge(run: SessionRun, timeout: float) -> dict:
             out["lagging"] = [f"server state unavailable: {exc}"]
             return out
         seq, want = state["seq"], state["hash"]
-        await asyncio.gather(*(reach(b, seq) for b in bots))
-        if any(b.client.seq > seq for b in bots) and CLOCK.now() < deadline:
+        mirrors = await asyncio.gather(
+            *(reach(b, seq) for b in bots), *(reach_isolated(b, seq) for b in run.isolated)
+        )
+        if any(at > seq for _, at, _ in mirrors) and CLOCK.now() < deadline:
             continue  # the server moved on while we waited: check at its new head
         out.update(seq=seq, hash=want)
-        out["lagging"] = [b.client.participant for b in bots if b.client.seq != seq]
-        out["diverged"] = [
-            b.client.participant
-            for b in bots
-            if b.client.seq == seq and b.client.scene_hash() != want
-        ]
+        out["lagging"] = [who for who, at, _ in mirrors if at != seq]
+        out["diverged"] = [who for who, at, got in mirrors if at == seq and got != want]
         out["converged"] = not out["lagging"] and not out["diverged"]
         out["seconds"] = {p: round(s, 3) for p, s in done_at.items()}
         return out

@@ -24,8 +24,8 @@ from collections.abc import Awaitable, Callable
 
 from clients.bots.abuse import run_probes
 from clients.bots.bot import Bot, SessionRun
-from clients.bots.metrics import CLOCK
-from clients.bots.throttle import ThrottledProxy
+from clients.bots.isolated import IsolatedBot
+from clients.bots.metrics import CLOCK, process_cpu_seconds, process_run_delay_seconds
 
 GESTURE = 60  # drag frames per gesture (2 s at 30 Hz); each gesture ends with one durable op
 KEEP_ANNOTATIONS = 4  # per editor, far below the scene's cap
@@ -233,50 +233,78 @@ async def reconnect_storm(run: SessionRun) -> None:
 async def slow_reader(run: SessionRun) -> None:
     """The conference with a sculptor (a stream of large lattice edits) and, in session 0, one
     more viewer whose link reads only ``slow_rate`` B/s from ``slow_at`` (half way) through
-    the load phase (``clients`` counts it). Fan-out is recorded per phase (``@before``,
-    ``@during``) so that the others' latency with and without the slow reader compare within
-    one run. The server's statistics of the slow connection are sampled every second: its send
-    queue, and the bytes it has written that the link has not taken yet (transport and kernel
-    socket buffers). At the end the link recovers and the slow reader must converge."""
+    the load phase (``clients`` counts it). The slow reader and its throttled link run in a
+    process of their own at idle priority (:mod:`clients.bots.isolated`): what its client does
+    with the backlog it reads (a resync snapshot, the catch-up at the end) must not delay the
+    other bots' receive time stamps in this process; what it costs the server stays counted.
+
+    Fan-out is recorded per phase so that the others' latency with and without the slow reader
+    compare within one run, the same bots under the same load: ``@before`` from
+    ``phase_warmup`` s (the start, when every behaviour starts at once, is left out) until
+    ``slow_at``, ``@during`` from there to the end. Frames the slow reader itself sends go to
+    ``from_slow_fanout``, not into the others' fan-out. The server's statistics of the slow
+    connection are sampled every second: its send queue, and the bytes it has written that the
+    link has not taken yet (transport and kernel socket buffers). At the end the link recovers
+    and the slow reader must converge."""
     o = run.options
     slow_here = run.index == 0 and run.size >= 2
     roles = conference_roles(run)
     bots = await run.join_all(roles[:-1] if slow_here else roles)
-    slow: Bot | None = None
-    proxy: ThrottledProxy | None = None
-    if slow_here:
-        host, port = _host_port(run.url)
-        proxy = ThrottledProxy(host, port)
-        await proxy.start()
-        run.closers.append(proxy.close)
-        slow = await run.join(len(bots), "viewer", url=proxy.url, fanout="slow_fanout")
+    slow = await run.join_isolated(len(bots), "viewer", throttled=True) if slow_here else None
     await run.begin()
     start_conference(run, bots)
+    info: dict = {}
+    if slow is not None:
+        info.update(client=slow.client_id, process=slow.policy)
+        run.report["slow_reader"] = info
+        await slow.call("point", node_ids(o.draggers)[0], 1.0)
+        run.spawn(_watch_connection(run, slow, info))
+    await run.until(min(o.phase_warmup / run.duration, o.slow_at / 2))
     if run.index == 0:
         run.metrics.phase = "before"
-    info: dict = {}
-    if slow is not None and proxy is not None:
-        info["client"] = slow.client.client_id
-        run.report["slow_reader"] = info
-        run.spawn(point(slow, node_ids(o.draggers)[0]))
-        run.spawn(_watch_connection(run, slow.client.client_id, proxy, info))
     await run.until(o.slow_at)
-    if proxy is not None:
-        proxy.rate = o.slow_rate
+    cpu = _ProcessCpu(slow.pid if slow is not None else None)
+    if slow is not None:
+        await slow.call("rate", o.slow_rate)
     if run.index == 0:
         run.metrics.phase = "during"
     await run.end()
     if run.index == 0:
         run.metrics.phase = None
-    if proxy is not None:
-        info["bytes_down_throttled"] = proxy.bytes_down
-        proxy.rate = None  # the link recovers; the runner then checks that it converges
+    if slow is not None:
+        info["process_cpu"] = cpu.summary()
+        await slow.call("stop")
+        info["bytes_down_throttled"] = (await slow.call("link"))["bytes_down"]
+        await slow.call("rate", None)  # the link recovers; the runner then checks convergence
 
 
-async def _watch_connection(run: SessionRun, client: str, proxy: ThrottledProxy, info: dict):
+class _ProcessCpu:
+    """CPU an isolated bot's process used, and its wait for the core, from now on."""
+
+    def __init__(self, pid: int | None) -> None:
+        self.pid = pid
+        self.t0 = CLOCK.now()
+        self.cpu0 = None if pid is None else process_cpu_seconds(pid)
+        self.wait0 = None if pid is None else process_run_delay_seconds(pid)
+
+    def summary(self) -> dict | None:
+        if self.pid is None or self.cpu0 is None:
+            return None
+        wall = CLOCK.now() - self.t0
+        cpu, wait = process_cpu_seconds(self.pid), process_run_delay_seconds(self.pid)
+        return {
+            "wall_s": round(wall, 3),
+            "cpu_s": None if cpu is None else round(cpu - self.cpu0, 3),
+            "mean_pct": None if cpu is None else round(100 * (cpu - self.cpu0) / wall, 2),
+            "waited_s": None if wait is None or self.wait0 is None else round(wait - self.wait0, 3),
+        }
+
+
+async def _watch_connection(run: SessionRun, slow: IsolatedBot, info: dict):
     """Sample the server's statistics of one connection every second into ``info``: its send
     queue, asyncio's write buffer and the kernel's send queue (what the slow client costs the
-    server), the socket's SO_SNDBUF, and the bytes written that the link has not taken yet."""
+    server), the socket's SO_SNDBUF, and the bytes written that the link has not taken yet;
+    ``resync_at``: when (s into the load phase) each resync was first seen."""
     info.update(
         queue_peak=0,
         transport_peak=0,
@@ -284,16 +312,19 @@ async def _watch_connection(run: SessionRun, client: str, proxy: ThrottledProxy,
         in_flight_peak=0,
         memory_peak=0,
         resyncs=0,
+        resync_at=[],
         samples=0,
     )
+    assert run.start is not None
     while True:
         await asyncio.sleep(1.0)
         stats = await run.server_stats()
         if stats is None:
             return
-        conn = next((c for c in stats["connections"] if c["client"] == client), None)
+        conn = next((c for c in stats["connections"] if c["client"] == slow.client_id), None)
         if conn is None:
             continue
+        link = await slow.call("link")
         info["send_queue_limit"] = stats["limits"]["send_queue_bytes"]
         info["socket_send_buffer"] = conn["socket_send_buffer"]
         info["samples"] += 1
@@ -305,8 +336,10 @@ async def _watch_connection(run: SessionRun, client: str, proxy: ThrottledProxy,
         info["memory_peak"] = max(info["memory_peak"], conn["queued_bytes"] + transport + kernel)
         # Written by the server but not yet read through the link: the two buffers above plus
         # the proxy's own (small) ones.
-        in_flight = conn["bytes_out"] - proxy.largest_down
+        in_flight = conn["bytes_out"] - link["largest_down"]
         info["in_flight_peak"] = max(info["in_flight_peak"], in_flight)
+        elapsed = round(CLOCK.now() - run.start, 1)
+        info["resync_at"] += [elapsed] * (conn["resyncs"] - info["resyncs"])
         info["resyncs"] = conn["resyncs"]
 
 
@@ -336,21 +369,14 @@ async def abuse(run: SessionRun) -> None:
         run.metrics.phase = None
 
 
-def _host_port(url: str) -> tuple[str, int]:
-    from urllib.parse import urlsplit
-
-    parts = urlsplit(url)
-    if parts.hostname is None or parts.port is None:
-        raise ValueError(f"url={url!r} needs an explicit host and port")
-    return parts.hostname, parts.port
-
-
 #: Shortest time the abuse scenario's ``@probing`` phase stays open (s).
 MIN_PROBING_S = 0.5
 
 # Option defaults that differ per scenario (the slow reader needs a stream it cannot keep up
 # with); an explicit option always wins.
-SCENARIO_DEFAULTS: dict[str, dict] = {"slow-reader": {"sculptors": 1, "sculpt_hz": 20.0}}
+SCENARIO_DEFAULTS: dict[str, dict] = {
+    "slow-reader": {"sculptors": 1, "sculpt_hz": 20.0, "phase_warmup": 2.0}
+}
 
 SCENARIOS: dict[str, Scenario] = {
     "conference": conference,
