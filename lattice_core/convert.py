@@ -508,11 +508,9 @@ def convert_with_report(
         fitted = _lattice_at(
             hist, n, dense, sharp, quads=quads, iterations=iterations, progress=progress
         )
-        budget = _quantisation_budget(tolerance, _fit_rms(fitted, dense, seed))
-        data, bits, decoded = _encode(fitted, budget, dense, metadata)
-        dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
-        tries.append((n, dist.rel_rms))
-        return _Candidate(n, decoded, data, bits, dist)
+        candidate = _quantised(fitted, n, dense, tolerance, metadata, seed)
+        tries.append((n, candidate.distance.rel_rms))
+        return candidate
 
     tries: list[tuple[int, float]] = []
     best: _Candidate | None = None
@@ -610,10 +608,18 @@ def _refine(
     fitted = _lattice_at(
         again, best.tri_faces, dense, sharp, quads=quads, iterations=iterations, progress=None
     )
+    return _quantised(fitted, best.tri_faces, dense, tolerance, metadata, seed)
+
+
+def _quantised(
+    fitted: LatticeMesh, tri_faces: int, dense: DenseTarget, tolerance, metadata, seed: int
+) -> _Candidate:
+    """The fitted lattice encoded with the fewest bits its error budget allows, decoded and
+    measured (what a .lat reader gets)."""
     budget = _quantisation_budget(tolerance, _fit_rms(fitted, dense, seed))
     data, bits, decoded = _encode(fitted, budget, dense, metadata)
     dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
-    return _Candidate(best.tri_faces, decoded, data, bits, dist)
+    return _Candidate(tri_faces, decoded, data, bits, dist)
 
 
 def _error_importance(mesh: LatticeMesh, v: np.ndarray) -> np.ndarray:
@@ -666,11 +672,9 @@ def _tighten_hausdorff(
         fitted = _lattice_at(
             again, n, dense, sharp, quads=quads, iterations=iterations, progress=None
         )
-        budget = _quantisation_budget(tolerance, _fit_rms(fitted, dense, seed))
-        data, bits, decoded = _encode(fitted, budget, dense, metadata)
-        dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
+        candidate = _quantised(fitted, n, dense, tolerance, metadata, seed)
+        dist = candidate.distance
         tries.append((n, dist.rel_rms))
-        candidate = _Candidate(n, decoded, data, bits, dist)
         if dist.rel_hausdorff < closest.distance.rel_hausdorff:
             closest = candidate
         if dist.rel_hausdorff <= hausdorff and (tolerance is None or dist.rel_rms <= tolerance):
