@@ -23,6 +23,7 @@ from clients.bots.metrics import (
     CLOCK,
     N_BUCKETS,
     CpuSampler,
+    OpDeliveries,
     bucket_bounds,
     bucket_index,
     process_cpu_seconds,
@@ -34,6 +35,15 @@ from session.protocol import Limits
 from session.server import ServerConfig, start_server
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_op_deliveries_count_repeats_and_skip_server_ops():
+    seen = OpDeliveries()
+    op = {"client": "c1", "cseq": 4, "seq": 10}
+    assert seen.first(op) == ("c1", 4)
+    assert seen.first({"client": "c2", "cseq": 4, "seq": 11}) == ("c2", 4)
+    assert seen.first(dict(op, seq=12)) is None and seen.duplicates == 1
+    assert seen.first({"client": None, "seq": 13}) is None and seen.duplicates == 1
 
 
 @pytest_asyncio.fixture

@@ -25,7 +25,7 @@ from typing import Any, Protocol
 import aiohttp
 
 from clients.bots.isolated import IsolatedBot, IsolatedSpec
-from clients.bots.metrics import CLOCK, Recorder
+from clients.bots.metrics import CLOCK, OpDeliveries, Recorder
 from clients.client import ClientRejected, SessionClient, WouldBlock
 from session.ops import OpRejected
 
@@ -139,9 +139,8 @@ class Bot:
         self.role = role
         self.client = client
         self.fanout = fanout
-        self.duplicates = 0
         self.unexpected_errors = 0
-        self._seen: set[tuple[str, int]] = set()
+        self._deliveries = OpDeliveries()
         self._down = asyncio.Event()
         self.rng = random.Random(run.rng.random())
         client.on("ephemeral", self._on_ephemeral)
@@ -160,17 +159,16 @@ class Bot:
             name = apart.get(frame.get("by"), self.fanout) if apart else self.fanout
             self.metrics.record(name, CLOCK.now() - ct)
 
+    @property
+    def duplicates(self) -> int:
+        return self._deliveries.duplicates
+
     def _on_op(self, record: dict, scene: Any) -> None:
-        client = record.get("client")
-        if client is None:
+        key = self._deliveries.first(record)
+        if key is None:
             return
-        key = (client, record["cseq"])
-        if key in self._seen:
-            self.duplicates += 1
-            return
-        self._seen.add(key)
         sent = self.run.sent.get(key)
-        if sent is not None and client != self.client.client_id:
+        if sent is not None and key[0] != self.client.client_id:
             self.metrics.record("op_" + self.fanout, CLOCK.now() - sent)
 
     def _on_error(self, code: str, message: str, frame: dict) -> None:

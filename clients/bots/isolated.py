@@ -36,7 +36,7 @@ import threading
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from clients.bots.metrics import CLOCK, Recorder
+from clients.bots.metrics import CLOCK, OpDeliveries, Recorder
 from clients.bots.throttle import ThrottledProxy
 from clients.client import ClientRejected, SessionClient
 
@@ -218,8 +218,7 @@ class _Agent:
         self.proxy: ThrottledProxy | None = None
         self.client: SessionClient | None = None
         self.arrivals: list[list] = []
-        self.duplicates = 0
-        self._seen: set[tuple[str, int]] = set()
+        self._deliveries = OpDeliveries()
         self._behaviours: set[asyncio.Task] = set()
         self._done = asyncio.Event()
 
@@ -265,16 +264,9 @@ class _Agent:
             self.metrics.record(self.spec.fanout, CLOCK.now() - ct)
 
     def _on_op(self, record: dict, scene: Any) -> None:
-        client = record.get("client")
-        if client is None:
-            return
-        key = (client, record["cseq"])
-        if key in self._seen:
-            self.duplicates += 1
-            return
-        self._seen.add(key)
-        if client != self.spec.client_id:
-            self.arrivals.append([client, record["cseq"], CLOCK.now()])
+        key = self._deliveries.first(record)
+        if key is not None and key[0] != self.spec.client_id:
+            self.arrivals.append([*key, CLOCK.now()])
 
     def _on_error(self, code: str, message: str, frame: dict) -> None:
         if "cseq" not in frame:
@@ -366,7 +358,7 @@ class _Agent:
             "statistics": None if client is None else asdict(client.statistics()),
             "connected": client is not None and client.connected,
             "participant": None if client is None else client.participant,
-            "duplicates": self.duplicates,
+            "duplicates": self._deliveries.duplicates,
             "arrivals": self.arrivals,
             "policy": self.policy,
         }

@@ -359,3 +359,25 @@ class CpuSampler:
             over_90_s=float(dt[pct > 90.0].sum()),
             waited=None if first is None or last is None else last - first,
         )
+
+
+class OpDeliveries:
+    """The op records one bot applied, by (client, cseq): the first delivery of each client op,
+    and how many arrived again (a duplicate is a protocol failure)."""
+
+    def __init__(self) -> None:
+        self.duplicates = 0
+        self._seen: set[tuple[str, int]] = set()
+
+    def first(self, record: dict) -> tuple[str, int] | None:
+        """The record's (client, cseq) the first time it arrives; None for ops the server made
+        itself and for repeats (which are counted)."""
+        client = record.get("client")
+        if client is None:
+            return None
+        key = (client, record["cseq"])
+        if key in self._seen:
+            self.duplicates += 1
+            return None
+        self._seen.add(key)
+        return key
