@@ -56,6 +56,7 @@ from session.protocol import (
 from session.scene import EMPTY_SCENE, Node, Scene, apply, scene_from_wire, scene_hash
 
 if TYPE_CHECKING:
+    from clients.shared_scenes import SharedScenes
     from replay.player import Player
 
 log = logging.getLogger("lattice.client")
@@ -148,6 +149,8 @@ class SessionClient:
         reconnect: reconnect automatically after a dropped connection.
         backoff_base, backoff_cap: seconds; full-jitter exponential backoff.
         rng: random source of the backoff jitter (seed it for reproducible tests).
+        shared: scenes shared with the other mirrors of this session in this process (bots):
+            each op is then applied once for all of them (see :mod:`clients.shared_scenes`).
     """
 
     def __init__(
@@ -163,8 +166,11 @@ class SessionClient:
         backoff_base: float = 0.25,
         backoff_cap: float = 10.0,
         rng: random.Random | None = None,
+        shared: SharedScenes | None = None,
     ) -> None:
         self._player = player
+        self._apply_record = apply if shared is None else shared.apply
+        self._shared = shared
         self._attached = False
         if player is not None:
             if url is not None or token is not None:
@@ -503,7 +509,10 @@ class SessionClient:
         elif kind == "snapshot":
             self.epoch = frame["epoch"]
             self._awaiting_snapshot = False
-            self._replace_mirror(scene_from_wire(frame["scene"]), frame["seq"])
+            scene = scene_from_wire(frame["scene"])
+            if self._shared is not None:
+                scene = self._shared.intern(scene, frame["seq"])
+            self._replace_mirror(scene, frame["seq"])
         elif kind == "ack":
             cseq = frame["cseq"]
             entry = self._pending.pop(cseq, None)
@@ -548,7 +557,7 @@ class SessionClient:
                 self._request_resync()
                 return
             try:
-                scene = apply(self.scene, record)
+                scene = self._apply_record(self.scene, record)
             except OpRejected as exc:
                 # The server applied this record, so the mirror has diverged from it: never
                 # keep a diverged mirror (nor die), count it and take a fresh snapshot.

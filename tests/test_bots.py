@@ -93,6 +93,9 @@ async def test_conference_converges_with_sane_metrics(server):
     assert 200 <= report["fanout_ms"]["count"] <= 2 * 30 * 2.0 * 4
     assert report["server_cpu"]["cpu_s"] > 0 and report["bot_cpu"] is not None
     assert outcome.metrics.histograms["fanout"].count == report["fanout_ms"]["count"]
+    # The five mirrors computed each op about once between them (SharedScenes).
+    messages = report["messages"]
+    assert 0 < messages["ops_computed"] <= messages["ops_applied"] // 3, messages
     # the bot process's timeline: the worst loop lag of each second of the 1.5 s load phase
     (timeline,) = report["bot_timeline"]
     assert len(timeline["lag_max_ms"]) == 2 and max(timeline["lag_max_ms"]) > 0
@@ -123,7 +126,7 @@ async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_pat
     limits = Limits(send_queue_bytes=16 * 1024)
     running = await start_server(ServerConfig(tmp_path / "data", limits=limits), port=0)
     try:
-        options = {"sculpt_hz": 60.0, "slow_rate": 4_000.0, "slow_at": 0.25}
+        options = {"sculpt_hz": 60.0, "slow_rate": 4_000.0, "slow_at": 0.2, "slow_until": 0.6}
         report = (await run(config(running, "slow-reader", 5, 3.0, options=options))).report
     finally:
         await running.stop()
@@ -144,7 +147,11 @@ async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_pat
     assert slow["kernel_peak"] <= slow["socket_send_buffer"], slow
     assert slow["memory_peak"] <= slow["queue_peak"] + slow["transport_peak"] + slow["kernel_peak"]
     assert slow["catchup_s"] is not None and slow["catchup_s"] < 30  # converged afterwards
-    assert slow["others_fanout_p99_ms"][0] is not None
+    # ...and it caught up while the load went on, once its link recovered
+    assert slow["recovered_s"] is not None and slow["recovered_s"] < 30, slow
+    # the others' fan-out on either side of the slow window, and within it
+    assert {"clear", "slow"} <= set(report["phases"])
+    assert None not in slow["others_fanout_p99_ms"], slow
     # It ran in a process of its own, at idle priority; its measurements came back.
     assert slow["process"] in ("SCHED_IDLE", "nice 19"), slow
     assert slow["process_cpu"]["cpu_s"] is not None and slow["process_cpu"]["wall_s"] > 0
@@ -221,6 +228,10 @@ async def test_converge_names_a_diverged_mirror(server):
     await a.client.submit({"type": "chat.post", "text": "hello"})
     result = await converge(run_, 5.0)
     assert result["converged"], result
+    # b joined after a, at the seq a held: its snapshot joined a's chain, so the two mirrors
+    # hold one scene and computed the chat op once between them.
+    assert a.client.scene is b.client.scene
+    assert run_.scenes.hits >= 1
     # A mirror that took an op the server never sequenced has the right seq, the wrong hash.
     from session.scene import apply
 
@@ -229,6 +240,10 @@ async def test_converge_names_a_diverged_mirror(server):
     b.client.scene = apply(b.client.scene, record)
     result = await converge(run_, 5.0)
     assert not result["converged"] and result["diverged"] == ["b0001"], result
+    # Sharing never carries the diverged mirror back: it computes the next op on its own.
+    await a.client.submit({"type": "chat.post", "text": "after"})
+    result = await converge(run_, 5.0)
+    assert result["diverged"] == ["b0001"] and a.client.scene is not b.client.scene, result
     for bot in run_.bots:
         await bot.client.close()
 
@@ -325,6 +340,7 @@ def test_report_fails_loudly_on_divergence():
         "bytes_in": 0,
         "eph_received": 0,
         "ops_applied": 0,
+        "ops_computed": 0,
         "snapshots": 0,
         "reconnects": 0,
         "offline": [],

@@ -27,6 +27,7 @@ import aiohttp
 from clients.bots.isolated import IsolatedBot, IsolatedSpec
 from clients.bots.metrics import CLOCK, OpDeliveries, Recorder
 from clients.client import ClientRejected, SessionClient, WouldBlock
+from clients.shared_scenes import SharedScenes
 from session.ops import OpRejected
 
 ROLES_THAT_DRAG = frozenset({"host", "presenter", "editor", "bot"})
@@ -43,9 +44,10 @@ class Options:
     sculptors: editors that send large lattice edits (``sculpt_vertices`` control vertices at
         ``sculpt_hz``), the stream a slow reader cannot keep up with.
     slow_rate: bytes per second of the slow reader's link.
-    slow_at: fraction of the load phase after which the slow reader's link slows down.
-    phase_warmup: seconds at the start of the load phase that the slow reader's ``@before``
-        phase leaves out (every behaviour starts at once then; at most half that phase).
+    slow_at, slow_until: fractions of the load phase between which the slow reader's link is
+        slow (it reads at full speed before and after).
+    phase_warmup: seconds at the start of the load phase that the slow reader's ``@clear``
+        phase leaves out (every behaviour starts at once then; at most half of that window).
     join_concurrency: joins in flight at once (join-storm ignores it: everyone at once).
     storm_at: fraction of the load phase at which reconnect-storm cuts every connection.
     settle_timeout: seconds to wait at the end for acks and for every mirror to catch up.
@@ -60,7 +62,8 @@ class Options:
     sculpt_hz: float = 10.0
     sculpt_vertices: int = 150
     slow_rate: float = 10_000.0
-    slow_at: float = 0.5
+    slow_at: float = 0.25
+    slow_until: float = 0.75
     phase_warmup: float = 0.0
     join_concurrency: int = 50
     storm_at: float = 1 / 3
@@ -78,6 +81,7 @@ class Options:
             ("sculpt_vertices", self.sculpt_vertices >= 1),
             ("slow_rate", self.slow_rate > 0),
             ("slow_at", 0 <= self.slow_at < 1),
+            ("slow_until", self.slow_at < self.slow_until <= 1),
             ("phase_warmup", self.phase_warmup >= 0),
             ("join_concurrency", self.join_concurrency >= 1),
             ("storm_at", 0 < self.storm_at < 1),
@@ -309,6 +313,7 @@ class SessionRun:
         self._barrier = barrier
         self.sent: dict[tuple[str, int], float] = {}
         self.bots: list[Bot] = []
+        self.scenes = SharedScenes()  # the in-process mirrors apply each op once between them
         self.isolated: list[IsolatedBot] = []
         self.apart_senders: dict[str, str] = {}
         self.start: float | None = None
@@ -333,6 +338,7 @@ class SessionRun:
             client_id=f"{participant}.{self.rng.getrandbits(32):08x}",
             clock=CLOCK,
             rng=random.Random(self.rng.random()),
+            shared=self.scenes,
         )
         return Bot(self, index, role, client, fanout)
 

@@ -42,6 +42,17 @@ class HostMonotonic:
 
 CLOCK = HostMonotonic()
 
+#: Client statistics that each bot process sums over its bots, and the report over processes.
+CLIENT_TOTALS = (
+    "gaps",
+    "frames_in",
+    "bytes_in",
+    "eph_received",
+    "ops_applied",
+    "snapshots",
+    "reconnects",
+)
+
 
 def bucket_index(us: int) -> int:
     """The bucket of a value in whole microseconds (0 <= us < 2**40)."""

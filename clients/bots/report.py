@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import TYPE_CHECKING, Any
 
-from clients.bots.metrics import Histogram, Recorder
+from clients.bots.metrics import CLIENT_TOTALS, Histogram, Recorder
 
 if TYPE_CHECKING:
     from clients.bots.runner import RunConfig, _Watch
@@ -39,17 +39,7 @@ def build_report(
     """
     total = {
         key: sum(r[key] for r in results)
-        for key in (
-            "bots",
-            "gaps",
-            "duplicates",
-            "frames_in",
-            "bytes_in",
-            "eph_received",
-            "ops_applied",
-            "snapshots",
-            "reconnects",
-        )
+        for key in ("bots", "duplicates", "ops_computed", *CLIENT_TOTALS)
     }
     report: dict[str, Any] = {
         "scenario": config.scenario,
@@ -86,6 +76,7 @@ def build_report(
         "frames_in": total["frames_in"],
         "eph_received": total["eph_received"],
         "ops_applied": total["ops_applied"],
+        "ops_computed": total["ops_computed"],
         "snapshots": total["snapshots"],
         "reconnects": total["reconnects"],
     }
@@ -207,11 +198,11 @@ def _scenario_sections(
             info["catchup_s"] = seconds.get(f"{session}/{participant}")
             phases = report["phases"]
             for metric in ("fanout", "op_fanout"):
-                before = phases.get("before", {}).get(f"{metric}_ms", {}).get("p99")
-                during = phases.get("during", {}).get(f"{metric}_ms", {}).get("p99")
-                info[f"others_{metric}_p99_ms"] = [before, during]
-                if before and during:
-                    info[f"others_{metric}_p99_change_pct"] = round(100 * (during / before - 1), 1)
+                clear = phases.get("clear", {}).get(f"{metric}_ms", {}).get("p99")
+                slow = phases.get("slow", {}).get(f"{metric}_ms", {}).get("p99")
+                info[f"others_{metric}_p99_ms"] = [clear, slow]
+                if clear and slow:
+                    info[f"others_{metric}_p99_change_pct"] = round(100 * (slow / clear - 1), 1)
             report["slow_reader"] = info
         for name in ("behaviour_failures",):
             if name in s:

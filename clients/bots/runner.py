@@ -37,7 +37,7 @@ import aiohttp
 
 from clients.bots.bot import Barrier, Bot, Options, SessionRun, server_stats
 from clients.bots.isolated import CALL_TIMEOUT, IsolatedBot
-from clients.bots.metrics import CLOCK, CpuSampler, Histogram, Recorder
+from clients.bots.metrics import CLIENT_TOTALS, CLOCK, CpuSampler, Histogram, Recorder
 from clients.bots.report import build_report
 from clients.bots.scenarios import SCENARIOS, setup_ops
 from clients.client import ClientRejected, SessionClient
@@ -487,18 +487,12 @@ class Part:
         finals = [b.final or {} for run in self.runs for b in run.isolated]
         stats += [f["statistics"] for f in finals if f.get("statistics")]
         duplicates = sum(b.duplicates for b in bots) + sum(f.get("duplicates", 0) for f in finals)
-        total = {
-            key: sum(s[key] for s in stats)
-            for key in (
-                "gaps",
-                "frames_in",
-                "bytes_in",
-                "eph_received",
-                "ops_applied",
-                "snapshots",
-                "reconnects",
-            )
-        }
+        total = {key: sum(s[key] for s in stats) for key in CLIENT_TOTALS}
+        # The in-process mirrors of a session compute each op once between them (SharedScenes);
+        # an isolated bot computes every op it applies.
+        total["ops_computed"] = sum(run.scenes.misses for run in self.runs) + sum(
+            f["statistics"]["ops_applied"] for f in finals if f.get("statistics")
+        )
         return {
             "metrics": self.metrics.to_dict(),
             "sessions": {run.session: run.report for run in self.runs},
