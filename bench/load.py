@@ -17,15 +17,19 @@ Rows (issue 8 targets):
   rooms-1000-10hz is the same with drags at 10 Hz, which one bot core can keep up with;
 - storm-500: reconnect storm, 500 clients in 10 sessions all cut at once: all resumed within
   10 s, no gaps, no duplicates, converged;
-- slow-50: a 50-client session where one client's link reads 10 KB/s from half way: the
-  others' p99 moves by <= 10 %, its memory at the server stays bounded, it converges after.
+- slow-50: a 50-client session where one client's link reads 10 KB/s through the middle half
+  of the load: the others' p99 moves by <= 10 %, its memory at the server stays bounded, it
+  catches up when its link recovers and converges.
 
 How slow-50 compares the others' p99 with and without the slow reader: within one run, the
 same 49 bots under the same load (the conference plus a sculptor streaming large lattice
-edits), in two phases of the load: ``before`` (from 2 s, leaving out the start, when every behaviour
-starts at once, to half way; the slow reader reads at full speed) and ``during`` (half way to
-the end; its link reads 10 KB/s, its send queue at the server fills, is dropped and it is
-moved to resync). 60 s of load, so each phase holds about 850 drag frames, 42,000 samples: a
+edits), in three windows of the load, clear, slow, clear: ``@clear`` from 2 s (leaving out
+the start, when every behaviour starts at once) to a quarter and from three quarters to the end
+(the slow reader reads at full speed), ``@slow`` in between (its link reads 10 KB/s, its send
+queue at the server fills, is dropped and it is moved to resync). With the slow window in the
+middle, a host that drifts over the run (this machine's CPU per frame varies by 20 % from one
+run to the next) weighs on both sides alike; two sequential halves put all the drift on one
+side. 60 s of load, so each side holds about 850 drag frames, 42,000 samples: a
 p99 over one frame's 49 receivers moves in steps of 49 samples, and shorter phases let a
 single slow second decide it. The slow reader and its throttling proxy run in a process of
 their own at SCHED_IDLE priority on the bot core (clients/bots/isolated.py): what its client
@@ -256,7 +260,8 @@ def verdicts(rows: list[tuple[Row, dict]]) -> str:
                 f"{queue} B of {s.get('send_queue_limit')}, asyncio {s.get('transport_peak')} B, "
                 f"kernel {s.get('kernel_peak')} B), within queue peak + SO_SNDBUF {sndbuf} B "
                 f"(+ asyncio) = {bound} B; resyncs {s.get('resyncs')} (at {s.get('resync_at')} s), "
-                f"caught up in {s.get('catchup_s')} s; its own process ({s.get('process')}) "
+                f"caught up {s.get('recovered_s')} s after its link recovered; its own process "
+                f"({s.get('process')}) "
                 f"used {(s.get('process_cpu') or {}).get('mean_pct')} % of a core while throttled"
                 if change is not None
                 else str(s)
@@ -268,6 +273,7 @@ def verdicts(rows: list[tuple[Row, dict]]) -> str:
                 and sndbuf > 0
                 and s.get("kernel_peak", 1 << 40) <= sndbuf
                 and s.get("memory_peak", 1 << 40) <= bound
+                and s.get("recovered_s") is not None
                 and ours["converged"]
             )
             rs = relay.get("slow_reader", {})

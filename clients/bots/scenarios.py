@@ -232,20 +232,23 @@ async def reconnect_storm(run: SessionRun) -> None:
 
 async def slow_reader(run: SessionRun) -> None:
     """The conference with a sculptor (a stream of large lattice edits) and, in session 0, one
-    more viewer whose link reads only ``slow_rate`` B/s from ``slow_at`` (half way) through
-    the load phase (``clients`` counts it). The slow reader and its throttled link run in a
-    process of their own at idle priority (:mod:`clients.bots.isolated`): what its client does
-    with the backlog it reads (a resync snapshot, the catch-up at the end) must not delay the
-    other bots' receive time stamps in this process; what it costs the server stays counted.
+    more viewer whose link reads only ``slow_rate`` B/s from ``slow_at`` to ``slow_until`` of
+    the load phase, and at full speed before and after (``clients`` counts it). The slow reader
+    and its throttled link run in a process of their own at idle priority
+    (:mod:`clients.bots.isolated`): what its client does with the backlog it reads (a resync
+    snapshot, the catch-up) must not delay the other bots' receive time stamps in this process;
+    what it costs the server stays counted.
 
-    Fan-out is recorded per phase so that the others' latency with and without the slow reader
-    compare within one run, the same bots under the same load: ``@before`` from
-    ``phase_warmup`` s (the start, when every behaviour starts at once, is left out) until
-    ``slow_at``, ``@during`` from there to the end. Frames the slow reader itself sends go to
-    ``from_slow_fanout``, not into the others' fan-out. The server's statistics of the slow
-    connection are sampled every second: its send queue, and the bytes it has written that the
-    link has not taken yet (transport and kernel socket buffers). At the end the link recovers
-    and the slow reader must converge."""
+    The others' latency with and without the slow reader compares within one run, the same bots
+    under the same load, in the order clear, slow, clear: fan-out is recorded as ``@clear``
+    from ``phase_warmup`` s (the start, when every behaviour starts at once, is left out) to
+    ``slow_at`` and again from ``slow_until`` to the end, and as ``@slow`` in between. With
+    the slow window in the middle, a host that drifts slower or faster over the run weighs on
+    both sides alike. Frames the slow reader itself sends go to ``from_slow_fanout``, not into
+    the others' fan-out. The server's statistics of the slow connection are sampled every
+    second: its send queue, and the bytes it has written that the link has not taken yet
+    (transport and kernel socket buffers). When its link recovers, the slow reader must catch
+    up with the others while the load goes on (``recovered_s``), and converge at the end."""
     o = run.options
     slow_here = run.index == 0 and run.size >= 2
     roles = conference_roles(run)
@@ -261,21 +264,35 @@ async def slow_reader(run: SessionRun) -> None:
         run.spawn(_watch_connection(run, slow, info))
     await run.until(min(o.phase_warmup / run.duration, o.slow_at / 2))
     if run.index == 0:
-        run.metrics.phase = "before"
+        run.metrics.phase = "clear"
     await run.until(o.slow_at)
     cpu = _ProcessCpu(slow.pid if slow is not None else None)
     if slow is not None:
         await slow.call("rate", o.slow_rate)
     if run.index == 0:
-        run.metrics.phase = "during"
+        run.metrics.phase = "slow"
+    await run.until(o.slow_until)
+    if slow is not None:
+        info["process_cpu"] = cpu.summary()
+        await slow.call("rate", None)
+        run.spawn(_recovery(slow, bots, info), background=True)
+    if run.index == 0:
+        run.metrics.phase = "clear"
     await run.end()
     if run.index == 0:
         run.metrics.phase = None
     if slow is not None:
-        info["process_cpu"] = cpu.summary()
         await slow.call("stop")
-        info["bytes_down_throttled"] = (await slow.call("link"))["bytes_down"]
-        await slow.call("rate", None)  # the link recovers; the runner then checks convergence
+        info["bytes_down"] = (await slow.call("link"))["bytes_down"]
+
+
+async def _recovery(slow: IsolatedBot, bots: list[Bot], info: dict) -> None:
+    """Seconds from the link's recovery until the slow reader holds every op the others held
+    then (``recovered_s``)."""
+    started = CLOCK.now()
+    target = max((b.client.seq for b in bots), default=0)
+    reached = await slow.call("reach", target, 60.0, timeout=65.0)
+    info["recovered_s"] = round(CLOCK.now() - started, 3) if reached["seq"] >= target else None
 
 
 class _ProcessCpu:
