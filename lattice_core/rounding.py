@@ -33,8 +33,10 @@ class RoundingStencil:
     """Sparse linear maps from lattice vertex positions (V, 3) to everything the surface needs.
 
     Attributes:
-        control: (20 P, V) CSR; rows 20 p .. 20 p + 19 are sub-patch p's control points in
-            :mod:`lattice_core.gregory` slot order.
+        control_rows: (D, V) CSR; the distinct control points (sub-patches share their corners
+            and edge points), see :func:`_patch_controls`.
+        control_source: (20 P,) the row of ``control_rows`` in each sub-patch slot:
+            ``control = control_rows[control_source]``.
         m1_point: (nM1, V) CSR; the M1 vertices (ghosts included) from the lattice vertices.
         centroid: (F1, V) CSR; M1 face centroids (exact limit points).
         fourier_cos, fourier_sin: (F1, V) CSR; the Fourier tangents T1, T2 of each M1 face, whose
@@ -52,7 +54,8 @@ class RoundingStencil:
             -1 elsewhere.
     """
 
-    control: sp.csr_matrix
+    control_rows: sp.csr_matrix
+    control_source: np.ndarray
     m1_point: sp.csr_matrix
     centroid: sp.csr_matrix
     fourier_cos: sp.csr_matrix
@@ -72,13 +75,29 @@ class RoundingStencil:
         return len(self.patch_vertex)
 
     @cached_property
+    def control(self) -> sp.csr_matrix:
+        """(20 P, V) CSR; rows 20 p .. 20 p + 19 are sub-patch p's control points in
+        :mod:`lattice_core.gregory` slot order."""
+        return self.control_rows[self.control_source]
+
+    @cached_property
     def m1_face_sizes(self) -> np.ndarray:
         return self.m1.face_sizes
 
 
-def _coo(rows, cols, vals, shape) -> sp.csr_matrix:
+def _triplets(rows, cols, vals, shape) -> sp.csr_matrix:
+    """CSR from lists of (row, column, value) blocks; duplicates are kept, not summed.
+
+    Every matrix built this way only enters products, which add duplicates up anyway; scipy's
+    COO conversion would sort and merge them first, most of the cost of building the stencil.
+    The blocks are runs of increasing rows, which the stable sort merges in a few passes.
+    """
+    r = np.concatenate(rows)
+    order = np.argsort(r, kind="stable")
+    indptr = np.zeros(shape[0] + 1, dtype=np.int64)
+    np.cumsum(np.bincount(r, minlength=shape[0]), out=indptr[1:])
     return sp.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape
+        (np.concatenate(vals)[order], np.concatenate(cols)[order], indptr), shape=shape
     )
 
 
@@ -127,7 +146,7 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     tau = np.where(corner_vertex, 0.0, w_v / 4.0)
     a, b = top.he_src[cut_he], top.he_dst[cut_he]
     n_points = H + 2 * n_cut
-    w1 = _coo(
+    w1 = _triplets(
         [he, he, he, rep, beta_src, beta_src, beta_dst, beta_dst],
         [src, nxt, prv, top.indices[target], a, b, b, a],
         [c_self, c_next, c_prev, c_ds[rep] * alpha, 1 - tau[a], tau[a], 1 - tau[b], tau[b]],
@@ -172,8 +191,11 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     n_m1 = n_points + len(bnd)
     all_indices = np.concatenate([m1_indices, ghost_quads])
     all_offsets = np.concatenate([offsets, offsets[-1] + 4 * np.arange(1, len(bnd) + 1)])
-    m1 = build_topology((all_offsets, all_indices), n_m1, check_vertex_fans=False)
-    w1_full = sp.vstack([w1, w1[bnd_vertices]]).tocsr()
+    if len(bnd):
+        m1 = build_topology((all_offsets, all_indices), n_m1, check_vertex_fans=False)
+        w1_full = sp.vstack([w1, w1[bnd_vertices]]).tocsr()
+    else:  # no boundary and no crease: no ghost ring
+        m1, w1_full = real, w1
 
     # Canonical keys of M1 boundary points: (lattice edge, which endpoint), equal on both sheets.
     vertex_key = np.full(n_m1, -1, dtype=np.int64)
@@ -190,17 +212,18 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     canonical = np.where(along_edge, ka // 2, top.n_edges + at_vertex)
     _, ghost_key[n_real_faces:] = np.unique(canonical, return_inverse=True)
 
-    # ---- per-M1-face data as matrices over M1 points ---------------------------------------
-    cen_m1, handle_m1, nu_m1, cos_m1, sin_m1 = _face_data(m1)
-
     # ---- sub-patches ------------------------------------------------------------------------
     patch_vertex = np.arange(n_points)  # every non-ghost M1 vertex
     c0 = _first_corner(m1, patch_vertex, n_real_faces)
-    control_m1, patch_faces, patch_edges = _patch_controls(m1, c0)
+    distinct_m1, control_source, patch_faces, patch_edges = _patch_controls(m1, c0)
     # All per-face rows over lattice vertices in one product: [centroid; handle; nu; cos; sin].
     F1, H1 = m1.n_faces, m1.n_halfedges
-    over_lattice = (sp.vstack([cen_m1, handle_m1, nu_m1, cos_m1, sin_m1]).tocsr() @ w1_full).tocsr()
-    control = (control_m1 @ over_lattice[: F1 + 2 * H1]).tocsr()
+    over_lattice = (_face_data(m1) @ w1_full).tocsr()
+    control_rows = (distinct_m1 @ over_lattice).tocsr()
+    # Terms that cancel leave round-off entries (|c| < 1e-14 of coefficients summing to one) in
+    # a tenth of the slots; every warm product would pay for them.
+    control_rows.data[np.abs(control_rows.data) < 1e-14] = 0.0
+    control_rows.eliminate_zeros()
     centroid = over_lattice[:F1]
 
     # Where lattice vertices land (2.6): V-face centroid, or the crease/boundary point.
@@ -212,10 +235,11 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     lattice_face[:H] = top.he_face
     lattice_face[beta_src] = top.he_face[cut_he]
     lattice_face[beta_dst] = top.he_face[cut_he]
-    for matrix in (control, centroid, vertex_point):
+    for matrix in (control_rows, centroid, vertex_point):
         matrix.sort_indices()
     return RoundingStencil(
-        control=control,
+        control_rows=control_rows,
+        control_source=control_source.ravel(),
         m1_point=w1_full,
         centroid=centroid,
         fourier_cos=over_lattice[F1 + 2 * H1 : 2 * F1 + 2 * H1],
@@ -282,34 +306,46 @@ def _vertex_faces(top: Topology, cut_edge, beta_of, H):
     return full[full >= 0], sizes, top.he_src[starts], is_open
 
 
-def _face_data(m1: Topology):
-    """Centroid, handle, nu and Fourier-tangent rows of every M1 face, over M1 points."""
+def _face_data(m1: Topology) -> sp.csr_matrix:
+    """Rows over M1 points, stacked: centroid (F), handle (H), nu (H), Fourier cos, sin (F).
+
+    Every row is a fixed combination of the points of one M1 face, so the rows are written
+    straight into CSR arrays, in order (no triplets to sort).
+    """
     F, Hm = m1.n_faces, m1.n_halfedges
-    k = m1.face_sizes[m1.he_face].astype(np.float64)
     he = np.arange(Hm)
-    cen = sp.csr_matrix((1.0 / k, (m1.he_face, m1.he_src)), shape=(F, m1.n_vertices))
-    # Edge midpoints mu_h = (y_h + y_next)/2 per half-edge.
-    mid = _coo([he, he], [m1.he_src, m1.he_dst], [np.full(Hm, 0.5)] * 2, (Hm, m1.n_vertices))
-    # Handle h_j = (2/k) sum_l cos(2 pi (l - j)/k) (mu_l - c); sum of the cosine weights is 0 so
-    # the centroid term vanishes except for k <= 2 (never present).
-    sizes = m1.face_sizes[m1.he_face]
-    rep = np.repeat(he, sizes)
-    off = np.arange(len(rep)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-    start = m1.offsets[m1.he_face]
-    other = start[rep] + (m1.he_corner[rep] + off) % sizes[rep]
-    weight = (2.0 / sizes[rep]) * np.cos(2 * np.pi * off / sizes[rep])
-    mix = sp.csr_matrix((weight, (rep, other)), shape=(Hm, Hm))
-    handle = (mix @ mid - sp.diags(np.asarray(mix.sum(axis=1)).ravel()) @ cen[m1.he_face]).tocsr()
-    # nu(z, Phi) = c/9 + 2/9 (mu_z + mu_prev(z)) + 4/9 z
-    nu = (
-        cen[m1.he_face] / 9.0
-        + (2.0 / 9.0) * (mid + mid[m1.he_prev])
-        + sp.csr_matrix((np.full(Hm, 4.0 / 9.0), (he, m1.he_src)), shape=(Hm, m1.n_vertices))
-    ).tocsr()
-    angle = 2 * np.pi * m1.he_corner / k
-    cos_rows = sp.csr_matrix((np.cos(angle), (m1.he_face, m1.he_src)), shape=cen.shape)
-    sin_rows = sp.csr_matrix((np.sin(angle), (m1.he_face, m1.he_src)), shape=cen.shape)
-    return cen, handle, nu, cos_rows, sin_rows
+    k = m1.face_sizes[m1.he_face]
+    kf = m1.face_sizes.astype(np.float64)
+    # Every (half-edge h, corner of its face), the corner counted from h's own: offset off.
+    rep = np.repeat(he, k)
+    kr = k[rep].astype(np.float64)
+    off = np.arange(len(rep)) - np.repeat(np.cumsum(k) - k, k)
+    corner_src = m1.he_src[m1.offsets[m1.he_face[rep]] + (m1.he_corner[rep] + off) % k[rep]]
+    # Handle h_j = (2/k) sum_l cos(2 pi (l - j)/k) (mu_l - c) over the edge midpoints mu_l =
+    # (y_l + y_l+1)/2; the cosines sum to 0 (k >= 3), so c drops out and point y_m gets
+    # (1/k) (cos(2 pi (m - j)/k) + cos(2 pi (m - 1 - j)/k)).
+    angle = 2 * np.pi * off / kr
+    handle = (np.cos(angle) + np.cos(angle - 2 * np.pi / kr)) / kr
+    # nu(z, Phi) = c/9 + 2/9 (mu_z + mu_prev(z)) + 4/9 z: every point of the face gets c's
+    # 1/(9 k), then z 6/9 and its two neighbours 1/9 each (k + 3 entries per row).
+    nu_start = np.cumsum(k + 3) - (k + 3)
+    nu_cols = np.empty(len(rep) + 3 * Hm, dtype=np.int64)
+    nu_vals = np.empty(len(nu_cols))
+    spread = nu_start[rep] + off
+    nu_cols[spread], nu_vals[spread] = corner_src, 1.0 / (9.0 * kr)
+    for t, (neighbour, weight) in enumerate(
+        ((m1.he_src, 6 / 9), (m1.he_dst, 1 / 9), (m1.he_src[m1.he_prev], 1 / 9))
+    ):
+        nu_cols[nu_start + k + t], nu_vals[nu_start + k + t] = neighbour, weight
+    corner_angle = 2 * np.pi * m1.he_corner / k
+    face_sizes = m1.face_sizes
+    lengths = np.concatenate([face_sizes, k, k + 3, face_sizes, face_sizes])
+    indptr = np.zeros(len(lengths) + 1, dtype=np.int64)
+    np.cumsum(lengths, out=indptr[1:])
+    indices = np.concatenate([m1.he_src, corner_src, nu_cols, m1.he_src, m1.he_src])
+    centroid = np.repeat(1.0 / kf, face_sizes)
+    data = np.concatenate([centroid, handle, nu_vals, np.cos(corner_angle), np.sin(corner_angle)])
+    return sp.csr_matrix((data, indices, indptr), shape=(3 * F + 2 * Hm, m1.n_vertices))
 
 
 def _first_corner(m1: Topology, vertices: np.ndarray, n_real_faces: int) -> np.ndarray:
@@ -326,7 +362,19 @@ def _first_corner(m1: Topology, vertices: np.ndarray, n_real_faces: int) -> np.n
 
 
 def _patch_controls(m1: Topology, c0: np.ndarray):
-    """Sparse (20 P, F1 + 2 H1) map from [centroids; handles; nus] to control points."""
+    """The distinct control points of all sub-patches, and which one fills each slot.
+
+    Sub-patches share most of their control points: the corners are M1 face centroids (shared
+    by the sub-patches around the face) and the edge points are ``centroid + 2/3 handle`` of one
+    M1 half-edge (shared by the two sub-patches along the M1 edge); only the eight face points
+    are a sub-patch's own. Returns:
+
+    * rows: sparse (F1 + H1 + 8 P, 3 F1 + 2 H1) map from the rows of :func:`_face_data`
+      (centroids, handles, nus; the Fourier rows take no part) to the distinct points: the F1
+      centroids, the H1 half-edge points, then sub-patch p's face points at F1 + H1 + 8 p + k;
+    * source: (P, 20) the distinct point in each slot (:mod:`lattice_core.gregory` order);
+    * patch_faces (P, 4) and patch_edges (P, 4).
+    """
     F, Hm = m1.n_faces, m1.n_halfedges
     P = len(c0)
     nxt, prv, tw = m1.he_next, m1.he_prev, m1.he_twin
@@ -339,15 +387,6 @@ def _patch_controls(m1: Topology, c0: np.ndarray):
     size = [m1.face_sizes[fi].astype(np.float64) for fi in face]
     cosk = [np.cos(2 * np.pi / s) for s in size]
 
-    rows, cols, vals = [], [], []
-    base = 20 * np.arange(P)
-
-    def add(target_slot, terms):
-        for col, coef in terms:
-            rows.append(base + target_slot)
-            cols.append(col)
-            vals.append(np.broadcast_to(coef, (P,)).astype(np.float64))
-
     def C(f):  # centroid column
         return f
 
@@ -357,49 +396,61 @@ def _patch_controls(m1: Topology, c0: np.ndarray):
     def Nc(h):  # nu column
         return F + Hm + h
 
-    # Boundary points (b_ij): corners and shared-curve handles.
-    corner_terms = {
-        (0, 0): [(C(face[0]), 1.0)],
-        (3, 0): [(C(face[1]), 1.0)],
-        (3, 3): [(C(face[2]), 1.0)],
-        (0, 3): [(C(face[3]), 1.0)],
-        (1, 0): [(C(face[0]), 1.0), (Hc(prv[c[0]]), 2 / 3)],
-        (2, 0): [(C(face[1]), 1.0), (Hc(c[1]), 2 / 3)],
-        (3, 1): [(C(face[1]), 1.0), (Hc(prv[c[1]]), 2 / 3)],
-        (3, 2): [(C(face[2]), 1.0), (Hc(c[2]), 2 / 3)],
-        (1, 3): [(C(face[3]), 1.0), (Hc(c[3]), 2 / 3)],
-        (2, 3): [(C(face[2]), 1.0), (Hc(prv[c[2]]), 2 / 3)],
-        (0, 1): [(C(face[0]), 1.0), (Hc(c[0]), 2 / 3)],
-        (0, 2): [(C(face[3]), 1.0), (Hc(prv[c[3]]), 2 / 3)],
+    # Distinct points 0..F-1 are the centroids, F..F+Hm-1 the half-edge points (centroid plus
+    # 2/3 handle), then 8 face points per sub-patch of 7 terms each: written in row order.
+    he = np.arange(Hm)
+    face_cols = np.empty((P, 8, 7), dtype=np.int64)
+    face_vals = np.empty((P, 8, 7))
+    source = np.empty((P, 20), dtype=np.int64)
+    # Boundary points (b_ij): the corners and the shared curves' handles, by their M1 half-edge.
+    corners = {(0, 0): face[0], (3, 0): face[1], (3, 3): face[2], (0, 3): face[3]}
+    edges = {
+        (1, 0): prv[c[0]],
+        (2, 0): c[1],
+        (3, 1): prv[c[1]],
+        (3, 2): c[2],
+        (1, 3): c[3],
+        (2, 3): prv[c[2]],
+        (0, 1): c[0],
+        (0, 2): prv[c[3]],
     }
-    for (i, j), terms in corner_terms.items():
-        add(slot(i, j), terms)
+    for (i, j), f in corners.items():
+        source[:, slot(i, j)] = f
+    for (i, j), h in edges.items():
+        source[:, slot(i, j)] = F + h
+    b = {ij: [(C(f), 1.0)] for ij, f in corners.items()}
+    b |= {ij: [(C(m1.he_face[h]), 1.0), (Hc(h), 2 / 3)] for ij, h in edges.items()}
 
     # Face points: f = e_X (1 - c_Y/3 - 2 c_X/3) + X c_Y/3 + e_Y 2 c_X/3 + (nu_self - nu_other)/2.
-    def face_point(target, X, eX, eY, kx, ky, nu_self, nu_other):
+    def face_point(k, target, X, eX, eY, kx, ky, nu_self, nu_other):
         terms = []
         terms += [(col, coef * (1 - cosk[ky] / 3 - 2 * cosk[kx] / 3)) for col, coef in eX]
         terms += [(col, coef * cosk[ky] / 3) for col, coef in X]
         terms += [(col, coef * 2 * cosk[kx] / 3) for col, coef in eY]
         terms += [(Nc(nu_self), 0.5), (Nc(nu_other), -0.5)]
-        add(target, terms)
+        for t, (col, coef) in enumerate(terms):
+            face_cols[:, k, t] = col
+            face_vals[:, k, t] = coef
+        source[:, target] = F + Hm + 8 * np.arange(P) + k
 
-    b = corner_terms
-    face_point(slot(1, 1), b[0, 0], b[1, 0], b[2, 0], 0, 1, c[0], prv[c[0]])  # f00_v
-    face_point(SLOT_F00_U, b[0, 0], b[0, 1], b[0, 2], 0, 3, c[0], nxt[c[0]])  # f00_u
-    face_point(slot(2, 1), b[3, 0], b[2, 0], b[1, 0], 1, 0, c[1], nxt[c[1]])  # f30_v
-    face_point(SLOT_F30_U, b[3, 0], b[3, 1], b[3, 2], 1, 2, c[1], prv[c[1]])  # f30_u
-    face_point(SLOT_F33_U, b[3, 3], b[3, 2], b[3, 1], 2, 1, c[2], nxt[c[2]])  # f33_u
-    face_point(slot(2, 2), b[3, 3], b[2, 3], b[1, 3], 2, 3, c[2], prv[c[2]])  # f33_v
-    face_point(slot(1, 2), b[0, 3], b[1, 3], b[2, 3], 3, 2, c[3], nxt[c[3]])  # f03_v
-    face_point(SLOT_F03_U, b[0, 3], b[0, 2], b[0, 1], 3, 0, c[3], prv[c[3]])  # f03_u
+    face_point(0, slot(1, 1), b[0, 0], b[1, 0], b[2, 0], 0, 1, c[0], prv[c[0]])  # f00_v
+    face_point(1, SLOT_F00_U, b[0, 0], b[0, 1], b[0, 2], 0, 3, c[0], nxt[c[0]])  # f00_u
+    face_point(2, slot(2, 1), b[3, 0], b[2, 0], b[1, 0], 1, 0, c[1], nxt[c[1]])  # f30_v
+    face_point(3, SLOT_F30_U, b[3, 0], b[3, 1], b[3, 2], 1, 2, c[1], prv[c[1]])  # f30_u
+    face_point(4, SLOT_F33_U, b[3, 3], b[3, 2], b[3, 1], 2, 1, c[2], nxt[c[2]])  # f33_u
+    face_point(5, slot(2, 2), b[3, 3], b[2, 3], b[1, 3], 2, 3, c[2], prv[c[2]])  # f33_v
+    face_point(6, slot(1, 2), b[0, 3], b[1, 3], b[2, 3], 3, 2, c[3], nxt[c[3]])  # f03_v
+    face_point(7, SLOT_F03_U, b[0, 3], b[0, 2], b[0, 1], 3, 0, c[3], prv[c[3]])  # f03_u
 
-    control = _coo(rows, cols, vals, (20 * P, F + 2 * Hm))
-    control.sum_duplicates()
+    indptr = np.concatenate([np.arange(F), F + 2 * he, F + 2 * Hm + 7 * np.arange(8 * P + 1)])
+    edge_cols = np.stack([C(m1.he_face), Hc(he)], axis=1)
+    indices = np.concatenate([np.arange(F), edge_cols.ravel(), face_cols.ravel()])
+    data = np.concatenate([np.ones(F), np.tile([1.0, 2 / 3], Hm), face_vals.ravel()])
+    distinct = sp.csr_matrix((data, indices, indptr), shape=(F + Hm + 8 * P, 3 * F + 2 * Hm))
     patch_faces = np.stack(face, axis=1)
     # Sides v=0, u=1, v=1, u=0 lie over the M1 edges (y, p_0), (y, p_1), (y, p_2), (y, p_3).
     patch_edges = np.stack([m1.he_edge[prv[ci]] for ci in c], axis=1)
-    return control, patch_faces, patch_edges
+    return distinct, source, patch_faces, patch_edges
 
 
 def _vertex_point_rows(top, vface_ids, sector_vertex, sector_open, m1_real, bnd, centroid):

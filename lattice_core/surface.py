@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from lattice_core import gregory
+from lattice_core import frames, gregory
 from lattice_core.mesh import LatticeMesh
 from lattice_core.rounding import RoundingStencil, build_stencil
 from lattice_core.tessellate import TessellationPlan, build_plan
@@ -130,16 +130,18 @@ class LatticeSurface:
     def _control_by_patch(self, dtype: np.dtype) -> np.ndarray:
         """(3, P, 20): control points, one contiguous (patch, slot) block per coordinate.
 
-        Always multiplied in double precision (scipy's single-precision sparse product is the
-        slower one), then converted.
+        Summed in double precision whatever ``dtype`` (then rounded once).
         """
         cache = self.__dict__.setdefault("_controls_by_dtype", {})
-        if dtype not in cache:
-            if _FLOAT64 not in cache:
-                flat = self.stencil.control @ self.mesh.vertices
-                cache[_FLOAT64] = np.ascontiguousarray(flat.T).reshape(3, self.n_patches, 20)
-            cache[dtype] = cache[_FLOAT64].astype(dtype, copy=False)
-        return cache[dtype]
+        control = cache.get(dtype)
+        if control is None:
+            S, source = self.stencil.control_rows, self.stencil.control_source
+            control = cache[dtype] = np.empty((3, self.n_patches, 20), dtype=dtype)
+            vertices = np.ascontiguousarray(self.mesh.vertices)
+            frames.control_points(
+                S.indptr, S.indices, S.data, source, vertices, control.reshape(3, -1)
+            )
+        return control
 
     @cached_property
     def control_points(self) -> np.ndarray:
@@ -188,45 +190,51 @@ class LatticeSurface:
         points = np.empty((len(plan.weld), 3), dtype=dtype)
         normals = np.empty_like(points)
         usable = np.empty(len(plan.weld), dtype=bool)
+        n_rim = plan.n_rim
 
-        # Rim: (3 samples, 20) x (20, P) per coordinate, sample-major, then gather the homes.
-        # Coordinates stay separate 1-D arrays (cross products and norms on them are several
-        # times faster than on (N, 3) rows).
+        # Rim: (3 samples, 20) x (20, P) per coordinate, sample-major; each rim vertex reads
+        # its home's column.
         rim = np.matmul(rim_basis, control.transpose(0, 2, 1))
-        px, ux, vx, py, uy, vy, pz, uz, vz = np.take(rim.reshape(9, -1), plan.rim_flat, axis=1)
-        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
-        scale = np.sqrt(ux * ux + uy * uy + uz * uz) + np.sqrt(vx * vx + vy * vy + vz * vz)
-        length2 = nx * nx + ny * ny + nz * nz
-        rim_usable = usable[: plan.n_rim]
-        np.greater(length2, threshold * scale**4, out=rim_usable)
-        rim_usable &= (length2 > 0) & (scale > floor)
-        inverse = 1.0 / np.sqrt(np.where(rim_usable, length2, 1.0))
-        for k, (p, m) in enumerate(((px, nx), (py, ny), (pz, nz))):
-            points[: plan.n_rim, k] = p
-            np.multiply(m, inverse, out=normals[: plan.n_rim, k])
-
-        # Inner block: patch-major products land in output order, with no gather. The frame
-        # test uses each patch's control-net extent instead of per-sample lengths.
-        # Squared diagonals of the corner net: for a square of side a both sum to 4 a^2, and
-        # (|du| + |dv|)^4 is about 16 a^4 = their square.
-        corners = control[:, :, _CORNER_SLOTS]
-        diagonals = np.square(corners[:, :, 0] - corners[:, :, 2]).sum(axis=0)
-        diagonals += np.square(corners[:, :, 1] - corners[:, :, 3]).sum(axis=0)
-        limit = np.where(diagonals > floor**2, threshold * diagonals**2, np.inf).astype(dtype)
-        _inner_block(
-            control,
-            inner_basis,
-            limit,
-            points[plan.n_rim :].reshape(P, -1, 3),
-            normals[plan.n_rim :].reshape(P, -1, 3),
-            usable[plan.n_rim :].reshape(P, -1),
+        weak = np.empty(n_rim, dtype=bool)
+        frames.rim_frames(
+            rim.reshape(9, -1),
+            plan.rim_flat,
+            plan.rim_order,
+            threshold,
+            floor,
+            points[:n_rim],
+            normals[:n_rim],
+            usable[:n_rim],
+            weak,
         )
+        # Inner block: patch-major products land in output order, with no gather, in chunks
+        # whose products stay in cache.
+        K = inner_basis.shape[1] // 3
+        chunk = max(1, min(P, _INNER_CHUNK_SAMPLES // max(K, 1)))
+        grid = np.empty((3 * chunk, 3 * K), dtype=dtype)
+        inner_points = points[n_rim:].reshape(P, -1, 3)
+        inner_normals = normals[n_rim:].reshape(P, -1, 3)
+        inner_usable = usable[n_rim:].reshape(P, -1)
+        for p0 in range(0, P, chunk):
+            b = min(chunk, P - p0)
+            patches = control[:, p0 : p0 + b]
+            g = np.matmul(patches.reshape(3 * b, 20), inner_basis, out=grid[: 3 * b])
+            frames.inner_frames(
+                g,
+                patches,
+                _CORNER_SLOTS,
+                threshold,
+                floor,
+                inner_points[p0 : p0 + b],
+                inner_normals[p0 : p0 + b],
+                inner_usable[p0 : p0 + b],
+            )
 
         # At a sub-patch corner du x dv is parallel to the exact M1-face normal (design note
         # 2.3); where the frame is weak or degenerate there, take the exact normal instead.
-        weak = length2[plan.corner_rows] <= 1e-6 * scale[plan.corner_rows] ** 4
-        if weak.any():
-            rows, faces = plan.corner_rows[weak], plan.corner_faces[weak]
+        corner_weak = weak[plan.corner_rows]
+        if corner_weak.any():
+            rows, faces = plan.corner_rows[corner_weak], plan.corner_faces[corner_weak]
             t1 = self.stencil.fourier_cos[faces] @ self.mesh.vertices
             t2 = self.stencil.fourier_sin[faces] @ self.mesh.vertices
             exact = np.cross(t1, t2)
@@ -426,54 +434,9 @@ _FLOAT64 = np.dtype(np.float64)
 
 _INNER_CHUNK_SAMPLES = 16384
 # Slots of the corners b00, b30, b33, b03 (gregory.slot order).
-_CORNER_SLOTS = [gregory.slot(0, 0), gregory.slot(3, 0), gregory.slot(3, 3), gregory.slot(0, 3)]
-
-
-def _inner_block(
-    control: np.ndarray,
-    basis: np.ndarray,
-    limit: np.ndarray,
-    points: np.ndarray,
-    normals: np.ndarray,
-    usable: np.ndarray,
-) -> None:
-    """Positions and unit normals of every patch's inner samples, written in place.
-
-    control (3, P, 20); basis (20, 3 K): values, d/du, d/dv at the K inner samples; limit (P,)
-    the |du x dv|^2 below which a frame is degenerate; points and normals (P, K, 3) and usable
-    (P, K) are the outputs (unusable normals are left for the caller's fallback). Works through
-    the patches in chunks whose products and temporaries stay in cache, reusing its buffers.
-    """
-    _, P, _ = control.shape
-    K = basis.shape[1] // 3
-    B = max(1, min(P, _INNER_CHUNK_SAMPLES // max(K, 1)))
-    grid = np.empty((3 * B, 3 * K), dtype=control.dtype)
-    nx, ny, nz, length2, scratch = np.empty((5, B, K), dtype=control.dtype)
-    for p0 in range(0, P, B):
-        b = min(B, P - p0)
-        g = grid[: 3 * b]
-        np.matmul(control[:, p0 : p0 + b].reshape(3 * b, 20), basis, out=g)
-        (px, ux, vx), (py, uy, vy), (pz, uz, vz) = g.reshape(3, b, 3, K).transpose(0, 2, 1, 3)
-        cx, cy, cz, l2, t = nx[:b], ny[:b], nz[:b], length2[:b], scratch[:b]
-        np.multiply(uy, vz, out=cx)
-        cx -= np.multiply(uz, vy, out=t)
-        np.multiply(uz, vx, out=cy)
-        cy -= np.multiply(ux, vz, out=t)
-        np.multiply(ux, vy, out=cz)
-        cz -= np.multiply(uy, vx, out=t)
-        np.multiply(cx, cx, out=l2)
-        l2 += np.multiply(cy, cy, out=t)
-        l2 += np.multiply(cz, cz, out=t)
-        ok = usable[p0 : p0 + b]
-        np.greater(l2, limit[p0 : p0 + b, None], out=ok)
-        if not ok.all():
-            l2[~ok] = 1.0
-        np.sqrt(l2, out=l2)
-        np.divide(1.0, l2, out=l2)
-        out_p, out_n = points[p0 : p0 + b], normals[p0 : p0 + b]
-        for k, (position, normal) in enumerate(((px, cx), (py, cy), (pz, cz))):
-            out_p[:, :, k] = position
-            np.multiply(normal, l2, out=out_n[:, :, k])
+_CORNER_SLOTS = np.array(
+    [gregory.slot(0, 0), gregory.slot(3, 0), gregory.slot(3, 3), gregory.slot(0, 3)]
+)
 
 
 def _nondegenerate(normals: np.ndarray, a: np.ndarray, b: np.ndarray, floor: float) -> np.ndarray:

@@ -41,6 +41,7 @@ class TessellationPlan:
         n_rim: split vertices in the rim block.
         rim_flat: (n_rim,) ``rim sample index * P + home_patch``, the column of each rim vertex
             in a (rim samples x patches) grid flattened sample-major.
+        rim_order: (n_rim,) rim vertices by increasing ``rim_flat``.
         split_faces: (T, 3) triangles over split vertices (consistently oriented).
         weld: (Ns,) welded vertex of each split vertex (the identity without creases/boundaries
             that merge anything).
@@ -59,6 +60,7 @@ class TessellationPlan:
     home_sample: np.ndarray
     n_rim: int
     rim_flat: np.ndarray
+    rim_order: np.ndarray
     split_faces: np.ndarray
     weld: np.ndarray
     n_welded: int
@@ -89,31 +91,16 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
 
     # Split keying: faces and edges as they are.
     split_ids = _grid_ids(stencil, n, np.arange(m1.n_faces), np.arange(m1.n_edges))
-    # Welded keying: ghost faces and the boundary curves between two ghost faces by canonical key.
-    face_key = np.where(is_ghost_face, n_real + stencil.ghost_key, np.arange(m1.n_faces))
-    e_faces = _edge_faces(m1)
-    ghost_edge = is_ghost_face[e_faces[:, 0]] & is_ghost_face[e_faces[:, 1]]
-    ends = m1.edges
-    real_end = np.where(ends[:, 0] < len(stencil.patch_vertex), ends[:, 0], ends[:, 1])
-    edge_key = np.arange(m1.n_edges)
-    edge_key[ghost_edge] = m1.n_edges + stencil.vertex_key_of_m1[real_end[ghost_edge]]
-    welded_ids = _grid_ids(stencil, n, face_key, edge_key)
-
-    split_unique, first, split_inverse = np.unique(
-        split_ids.ravel(), return_index=True, return_inverse=True
-    )
-    split = split_inverse.reshape(split_ids.shape)
+    split, first = _compact(split_ids)
+    n_split = len(first)
     samples = (n + 1) ** 2
     P = stencil.n_patches
     home_patch, home_sample = np.divmod(first, samples)
-    # Welded ids numbered in order of first appearance among split vertices, so that the weld
-    # is the identity wherever nothing merges.
-    weld_key = welded_ids.ravel()[first]
-    _, first_of_key, key_of_split = np.unique(weld_key, return_index=True, return_inverse=True)
-    rank = np.empty(len(first_of_key), dtype=np.int64)
-    rank[np.argsort(first_of_key, kind="stable")] = np.arange(len(first_of_key))
-    weld = rank[key_of_split]
-    n_split, n_welded = len(split_unique), len(first_of_key)
+    if is_ghost_face.any():
+        weld = _weld(stencil, n, is_ghost_face, first)
+        n_welded = int(weld.max()) + 1
+    else:  # no boundary and no crease: the welded keying is the split one
+        weld, n_welded = np.arange(n_split), n_split
 
     # Inner samples have keys of their own, numbered after every rim key (see _grid_ids), so
     # they form the patch-major tail of both keyings.
@@ -144,11 +131,12 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="xy")
     s00 = (j * (n + 1) + i).ravel()
     s10, s01, s11 = s00 + 1, s00 + n + 1, s00 + n + 2
-    quads = np.stack([split[:, s00], split[:, s10], split[:, s11], split[:, s01]], axis=-1)
-    quads = quads.reshape(-1, 4)
-    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).reshape(-1, 3)
+    # Each grid quad (s00, s10, s11, s01) as the triangles (s00, s10, s11), (s00, s11, s01).
+    corners = np.stack([s00, s10, s11, s00, s11, s01], axis=1)
+    tris = split[:, corners].reshape(-1, 3)
     u, v = gregory.grid(n)
     rim_u, rim_v = u[rim_samples], v[rim_samples]
+    rim_flat = rim_index[home_sample[:n_rim]] * P + home_patch[:n_rim]
     inner_u, inner_v = u[inner_samples], v[inner_samples]
     return TessellationPlan(
         n=n,
@@ -158,7 +146,8 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
         home_patch=home_patch,
         home_sample=home_sample,
         n_rim=n_rim,
-        rim_flat=rim_index[home_sample[:n_rim]] * P + home_patch[:n_rim],
+        rim_flat=rim_flat,
+        rim_order=np.argsort(rim_flat),
         split_faces=tris,
         weld=weld,
         n_welded=n_welded,
@@ -168,6 +157,46 @@ def build_plan(stencil: RoundingStencil, n: int) -> TessellationPlan:
         corner_rows=corner_rows,
         corner_faces=corner_face[corner_rows],
     )
+
+
+def _compact(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ids renumbered 0.. in increasing key order, flat index of each key's first sample).
+
+    What ``np.unique(ids, return_index=True, return_inverse=True)`` gives, by counting: the
+    keys are dense (below the number of samples plus the shared keys), so no sort is needed.
+    """
+    flat = ids.ravel()
+    present = np.zeros(int(flat.max()) + 1, dtype=bool)
+    present[flat] = True
+    rank = np.cumsum(present) - 1
+    renumbered = rank[flat]
+    first = np.full(int(rank[-1]) + 1, len(flat))
+    np.minimum.at(first, renumbered, np.arange(len(flat)))
+    return renumbered.reshape(ids.shape), first
+
+
+def _weld(stencil: RoundingStencil, n: int, is_ghost_face: np.ndarray, first: np.ndarray):
+    """Welded vertex of every split vertex (``first``: a sample of each, flat in (P, samples)).
+
+    The welded keying keys ghost faces and the boundary curves between two ghost faces
+    canonically (lattice edge or vertex), so the sheets of a crease and the two sides of a
+    boundary share their vertices. Welded ids are numbered in order of first appearance among
+    split vertices, so that the weld is the identity wherever nothing merges.
+    """
+    m1 = stencil.m1
+    n_real = stencil.n_real_m1_faces
+    face_key = np.where(is_ghost_face, n_real + stencil.ghost_key, np.arange(m1.n_faces))
+    e_faces = _edge_faces(m1)
+    ghost_edge = is_ghost_face[e_faces[:, 0]] & is_ghost_face[e_faces[:, 1]]
+    ends = m1.edges
+    real_end = np.where(ends[:, 0] < len(stencil.patch_vertex), ends[:, 0], ends[:, 1])
+    edge_key = np.arange(m1.n_edges)
+    edge_key[ghost_edge] = m1.n_edges + stencil.vertex_key_of_m1[real_end[ghost_edge]]
+    weld_key = _grid_ids(stencil, n, face_key, edge_key).ravel()[first]
+    _, first_of_key, key_of_split = np.unique(weld_key, return_index=True, return_inverse=True)
+    rank = np.empty(len(first_of_key), dtype=np.int64)
+    rank[np.argsort(first_of_key, kind="stable")] = np.arange(len(first_of_key))
+    return rank[key_of_split]
 
 
 def _edge_faces(m1) -> np.ndarray:

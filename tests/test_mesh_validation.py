@@ -238,3 +238,21 @@ def test_demo_model_is_closed_outward_and_creased():
     assert np.count_nonzero(mesh.edge_weights == 0) >= 6
     assert np.count_nonzero(mesh.edge_weights == 0.5) == 16
     assert np.allclose(mesh.vertices[:, 0].min(), -mesh.vertices[:, 0].max())
+
+
+@pytest.mark.parametrize(
+    ("vertices", "message"),
+    [
+        pytest.param(np.where(CUBE_V == 1, np.nan, CUBE_V), "vertex 1 is not finite", id="nan"),
+        pytest.param(CUBE_V[:7], "topology has 8 vertices but 7 positions", id="count"),
+        pytest.param(CUBE_V[:, :2], "shape (V, 3)", id="shape"),
+        pytest.param(CUBE_V * [1, 1, 0], "is degenerate", id="flattened"),
+    ],
+)
+def test_with_vertices_validates_the_new_positions(vertices, message):
+    mesh = LatticeMesh(CUBE_V, CUBE_F, vertex_weights=np.full(8, 0.5))
+    with pytest.raises(LatticeMeshError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        mesh.with_vertices(vertices)
+    moved = mesh.with_vertices(CUBE_V + 1)
+    assert moved.topology is mesh.topology and moved.vertex_weights is mesh.vertex_weights
+    assert not moved.vertices.flags.writeable and moved.bounding_box.tolist()[0] == [1, 1, 1]

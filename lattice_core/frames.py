@@ -1,0 +1,140 @@
+"""Compiled inner loops of warm tessellation (numba): control points, and frames from products.
+
+Warm tessellation (new positions, same plan) is a sparse product, two dense products and then
+elementwise work per sample: a gather, a cross product, a norm, a degeneracy test, a division
+and the writes into interleaved (N, 3) rows. numpy makes one pass over memory for each of
+those, about twenty in all; at n = 4 they cost more than the products. Here each is one pass.
+The dense products stay with BLAS, which is much faster at them than a loop.
+
+Control points accumulate in float64 whatever the output type (rounded once when stored);
+frames are computed in the precision of the products. Compiled on first use and cached on disk
+next to this module (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_jit = numba.njit(cache=True, nogil=True, boundscheck=False)
+
+
+@_jit
+def control_points(indptr, indices, data, source, vertices, out):  # pragma: no cover - compiled
+    """out (3, R) = (S[source] @ vertices).T for the CSR matrix S (D, V) given by its three
+    arrays: each distinct row once (sub-patches share about half their control points), then
+    copied into the slots that use it."""
+    distinct = np.empty((len(indptr) - 1, 3))
+    for r in range(len(indptr) - 1):
+        x = 0.0
+        y = 0.0
+        z = 0.0
+        for jj in range(indptr[r], indptr[r + 1]):
+            j = indices[jj]
+            w = data[jj]
+            x += w * vertices[j, 0]
+            y += w * vertices[j, 1]
+            z += w * vertices[j, 2]
+        distinct[r, 0] = x
+        distinct[r, 1] = y
+        distinct[r, 2] = z
+    for r in range(len(source)):
+        d = source[r]
+        out[0, r] = distinct[d, 0]
+        out[1, r] = distinct[d, 1]
+        out[2, r] = distinct[d, 2]
+
+
+@_jit
+def _frame(ux, uy, uz, vx, vy, vz, threshold, floor):  # pragma: no cover - compiled
+    """(normal x, y, z, usable, weak) of one sample's frame du, dv.
+
+    usable: |du x dv|^2 above ``threshold`` (|du| + |dv|)^4, nonzero, and |du| + |dv| above
+    ``floor``; the normal is then unit, otherwise left as du x dv for the caller's fallbacks.
+    weak: |du x dv|^2 <= 1e-6 (|du| + |dv|)^4, where the exact corner normal is preferred.
+    """
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    length2 = nx * nx + ny * ny + nz * nz
+    scale = math.sqrt(ux * ux + uy * uy + uz * uz) + math.sqrt(vx * vx + vy * vy + vz * vz)
+    scale4 = scale * scale * scale * scale
+    usable = length2 > threshold * scale4 and length2 > 0.0 and scale > floor
+    if usable:
+        inverse = 1.0 / math.sqrt(length2)
+        nx *= inverse
+        ny *= inverse
+        nz *= inverse
+    return nx, ny, nz, usable, length2 <= 1e-6 * scale4
+
+
+@_jit
+def rim_frames(
+    grid, columns, order, threshold, floor, points, normals, usable, weak
+):  # pragma: no cover - compiled
+    """Rim vertices from a sample-major product: grid (9, M) holds rows x, du_x, dv_x, y, ...,
+    dv_z; vertex i is column ``columns[i]``. Writes points, normals (n, 3), usable, weak (n,).
+
+    Visits the vertices in ``order`` (by column), so the reads from the product, which is larger
+    than the cache, run forward; the writes, into smaller arrays, jump instead.
+    """
+    for i in order:
+        c = columns[i]
+        nx, ny, nz, ok, w = _frame(
+            grid[1, c], grid[4, c], grid[7, c], grid[2, c], grid[5, c], grid[8, c], threshold, floor
+        )
+        points[i, 0] = grid[0, c]
+        points[i, 1] = grid[3, c]
+        points[i, 2] = grid[6, c]
+        normals[i, 0] = nx
+        normals[i, 1] = ny
+        normals[i, 2] = nz
+        usable[i] = ok
+        weak[i] = w
+
+
+@_jit
+def inner_frames(
+    grid, control, corner_slots, threshold, floor, points, normals, usable
+):  # pragma: no cover - compiled
+    """Inner samples of b patches from a patch-major product.
+
+    grid (3 b, 3 K): row c b + p, column t K + k is coordinate c of kind t (value, d/du, d/dv)
+    at inner sample k of patch p. control (3, b, 20) the patches' control points: the frame
+    test uses each patch's corner-net diagonals instead of per-sample lengths (for a square of
+    side a both squared diagonals sum to 4 a^2, and (|du| + |dv|)^4 is about their square).
+    Writes points, normals (b, K, 3) and usable (b, K).
+    """
+    b = control.shape[1]
+    K = grid.shape[1] // 3
+    s0, s1, s2, s3 = corner_slots[0], corner_slots[1], corner_slots[2], corner_slots[3]
+    for p in range(b):
+        diagonals = 0.0
+        for c in range(3):
+            d02 = control[c, p, s0] - control[c, p, s2]
+            d13 = control[c, p, s1] - control[c, p, s3]
+            diagonals += d02 * d02 + d13 * d13
+        limit = threshold * diagonals * diagonals if diagonals > floor * floor else np.inf
+        rx, ry, rz = p, b + p, 2 * b + p
+        for k in range(K):
+            ux, uy, uz = grid[rx, K + k], grid[ry, K + k], grid[rz, K + k]
+            vx, vy, vz = grid[rx, 2 * K + k], grid[ry, 2 * K + k], grid[rz, 2 * K + k]
+            nx = uy * vz - uz * vy
+            ny = uz * vx - ux * vz
+            nz = ux * vy - uy * vx
+            length2 = nx * nx + ny * ny + nz * nz
+            ok = length2 > limit
+            if ok:
+                inverse = 1.0 / math.sqrt(length2)
+                nx *= inverse
+                ny *= inverse
+                nz *= inverse
+            points[p, k, 0] = grid[rx, k]
+            points[p, k, 1] = grid[ry, k]
+            points[p, k, 2] = grid[rz, k]
+            normals[p, k, 0] = nx
+            normals[p, k, 1] = ny
+            normals[p, k, 2] = nz
+            usable[p, k] = ok
