@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from functools import cached_property
 
-import numba
 import numpy as np
 
 from lattice_core.topology import LatticeMeshError, Topology, _frozen, build_topology
@@ -85,7 +83,9 @@ class LatticeMesh:
     @cached_property
     def bounding_box(self) -> np.ndarray:
         """(2, 3) min and max corner."""
-        return _frozen(_bounds(self.vertices))
+        from lattice_core import kernels
+
+        return _frozen(kernels.bounds(self.vertices))
 
     @property
     def diagonal(self) -> float:
@@ -200,49 +200,9 @@ def _check_edge_weights(weights: EdgeWeights, topology: Topology) -> np.ndarray:
 
 def _check_degenerate_faces(vertices: np.ndarray, topology: Topology) -> None:
     """Reject faces whose vector area vanishes (collinear or coincident corners)."""
-    bad = _first_degenerate_face(topology.offsets, topology.indices, vertices)
+    from lattice_core import kernels
+
+    bad = kernels.first_degenerate_face(topology.offsets, topology.indices, vertices)
     if bad >= 0:
         face = topology.indices[topology.offsets[bad] : topology.offsets[bad + 1]]
         raise LatticeMeshError(f"face {bad} {face.tolist()} is degenerate (zero area)")
-
-
-@numba.njit(cache=True, nogil=True)
-def _bounds(vertices):  # pragma: no cover - compiled
-    """(2, 3) min and max corner: one pass (numpy's reductions along the short axis are slow)."""
-    out = np.empty((2, 3))
-    for k in range(3):
-        out[0, k] = out[1, k] = vertices[0, k]
-    for i in range(1, len(vertices)):
-        for k in range(3):
-            x = vertices[i, k]
-            out[0, k] = min(out[0, k], x)
-            out[1, k] = max(out[1, k], x)
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _first_degenerate_face(offsets, indices, vertices) -> int:  # pragma: no cover - compiled
-    """The first face whose vector area is at most 1e-12 of its longest edge squared, or -1.
-
-    Compiled: every warm re-tessellation validates the moved positions, and numpy's dozen
-    passes over the half-edges cost more than the rest of a small mesh's tessellation.
-    """
-    for f in range(len(offsets) - 1):
-        start, end = offsets[f], offsets[f + 1]
-        a = indices[start]
-        ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
-        cx = cy = cz = 0.0
-        longest2 = 0.0
-        for h in range(start, end):
-            i, j = indices[h], indices[h + 1 if h + 1 < end else start]
-            sx, sy, sz = vertices[i, 0] - ax, vertices[i, 1] - ay, vertices[i, 2] - az
-            dx, dy, dz = vertices[j, 0] - ax, vertices[j, 1] - ay, vertices[j, 2] - az
-            cx += sy * dz - sz * dy
-            cy += sz * dx - sx * dz
-            cz += sx * dy - sy * dx
-            ex, ey, ez = dx - sx, dy - sy, dz - sz
-            longest2 = max(longest2, ex * ex + ey * ey + ez * ez)
-        area = math.sqrt(cx * cx + cy * cy + cz * cz)
-        if area <= 1e-12 * longest2:
-            return f
-    return -1

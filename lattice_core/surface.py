@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from lattice_core import frames, gregory
+from lattice_core import gregory
 from lattice_core.mesh import LatticeMesh
 from lattice_core.rounding import RoundingStencil, build_stencil
 from lattice_core.tessellate import TessellationPlan, build_plan
@@ -135,10 +135,12 @@ class LatticeSurface:
         cache = self.__dict__.setdefault("_controls_by_dtype", {})
         control = cache.get(dtype)
         if control is None:
+            from lattice_core import kernels
+
             S, source = self.stencil.control_rows, self.stencil.control_source
             control = cache[dtype] = np.empty((3, self.n_patches, 20), dtype=dtype)
             vertices = np.ascontiguousarray(self.mesh.vertices)
-            frames.control_points(
+            kernels.control_points(
                 S.indptr, S.indices, S.data, source, vertices, control.reshape(3, -1)
             )
         return control
@@ -178,6 +180,8 @@ class LatticeSurface:
         Normals are du x dv, the exact M1-face normal at sub-patch corners where du x dv is
         weak, and the offset rule where it vanishes.
         """
+        from lattice_core import kernels
+
         plan = self.plan(n)
         dtype = np.dtype(dtype)
         rim_basis, inner_basis = plan.bases_as(dtype)
@@ -196,7 +200,7 @@ class LatticeSurface:
         # its home's column.
         rim = np.matmul(rim_basis, control.transpose(0, 2, 1))
         weak = np.empty(n_rim, dtype=bool)
-        frames.rim_frames(
+        kernels.rim_frames(
             rim.reshape(9, -1),
             plan.rim_flat,
             plan.rim_order,
@@ -219,7 +223,7 @@ class LatticeSurface:
             b = min(chunk, P - p0)
             patches = control[:, p0 : p0 + b]
             g = np.matmul(patches.reshape(3 * b, 20), inner_basis, out=grid[: 3 * b])
-            frames.inner_frames(
+            kernels.inner_frames(
                 g,
                 patches,
                 _CORNER_SLOTS,

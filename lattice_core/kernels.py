@@ -1,4 +1,8 @@
-"""Compiled inner loops of warm tessellation (numba): control points, and frames from products.
+"""Compiled inner loops (numba) of the hot paths: validating moved positions, and warm
+tessellation's control points and frames.
+
+Imported on first use (``from lattice_core import kernels`` inside the functions that need it),
+so that importing lattice_core does not import numba (about 0.8 s).
 
 Warm tessellation (new positions, same plan) is a sparse product, two dense products and then
 elementwise work per sample: a gather, a cross product, a norm, a degeneracy test, a division
@@ -19,6 +23,48 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True, boundscheck=False)
+
+
+@_jit
+def bounds(vertices):  # pragma: no cover - compiled
+    """(2, 3) min and max corner: one pass (numpy's reductions along the short axis are slow)."""
+    out = np.empty((2, 3))
+    for k in range(3):
+        out[0, k] = out[1, k] = vertices[0, k]
+    for i in range(1, len(vertices)):
+        for k in range(3):
+            x = vertices[i, k]
+            out[0, k] = min(out[0, k], x)
+            out[1, k] = max(out[1, k], x)
+    return out
+
+
+@_jit
+def first_degenerate_face(offsets, indices, vertices) -> int:  # pragma: no cover - compiled
+    """The first face whose vector area is at most 1e-12 of its longest edge squared, or -1.
+
+    Every warm re-tessellation validates the moved positions, and numpy's dozen passes over
+    the half-edges cost more than the rest of a small mesh's tessellation.
+    """
+    for f in range(len(offsets) - 1):
+        start, end = offsets[f], offsets[f + 1]
+        a = indices[start]
+        ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
+        cx = cy = cz = 0.0
+        longest2 = 0.0
+        for h in range(start, end):
+            i, j = indices[h], indices[h + 1 if h + 1 < end else start]
+            sx, sy, sz = vertices[i, 0] - ax, vertices[i, 1] - ay, vertices[i, 2] - az
+            dx, dy, dz = vertices[j, 0] - ax, vertices[j, 1] - ay, vertices[j, 2] - az
+            cx += sy * dz - sz * dy
+            cy += sz * dx - sx * dz
+            cz += sx * dy - sy * dx
+            ex, ey, ez = dx - sx, dy - sy, dz - sz
+            longest2 = max(longest2, ex * ex + ey * ey + ez * ez)
+        area = math.sqrt(cx * cx + cy * cy + cz * cz)
+        if area <= 1e-12 * longest2:
+            return f
+    return -1
 
 
 @_jit
