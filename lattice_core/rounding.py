@@ -88,9 +88,9 @@ class RoundingStencil:
 def _triplets(rows, cols, vals, shape) -> sp.csr_matrix:
     """CSR from lists of (row, column, value) blocks; duplicates are kept, not summed.
 
-    Every matrix built this way only enters products, which add duplicates up anyway; scipy's
-    COO conversion would sort and merge them first, most of the cost of building the stencil.
-    The blocks are runs of increasing rows, which the stable sort merges in a few passes.
+    The matrix is only multiplied and summed, which add duplicates up anyway; scipy's COO
+    conversion would also sort and merge them. The blocks are runs of increasing rows, which
+    the stable sort merges in a few passes.
     """
     r = np.concatenate(rows)
     order = np.argsort(r, kind="stable")
