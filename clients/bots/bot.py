@@ -51,7 +51,7 @@ class Options:
     join_concurrency: joins in flight at once (join-storm ignores it: everyone at once).
     storm_at: fraction of the load phase at which reconnect-storm cuts every connection.
     settle_timeout: seconds to wait at the end for acks and for every mirror to catch up.
-    catchup_timeout: seconds the slow reader gets, still throttled, to converge at the end.
+    catchup_timeout: extra seconds the slow reader gets to converge at the end.
     """
 
     drag_hz: float = 30.0
