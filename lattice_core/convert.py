@@ -303,6 +303,40 @@ class _Candidate:
     distance: SurfaceDistance
 
 
+@dataclass(frozen=True, eq=False)
+class _Search:
+    """What every candidate lattice of one conversion is fitted to and encoded with."""
+
+    v: np.ndarray
+    f: np.ndarray
+    dense: DenseTarget
+    sharp: SharpEdges | None
+    quads: bool
+    iterations: int
+    tolerance: float | None
+    metadata: dict | None
+    seed: int
+
+    def candidate(
+        self, history: QemHistory, n_faces: int, progress: ProgressFn | None = None
+    ) -> _Candidate:
+        """The lattice of ``n_faces`` collapsed triangles, fitted, then encoded with the fewest
+        bits its error budget allows, decoded and measured (what a .lat reader gets)."""
+        fitted = _lattice_at(
+            history,
+            n_faces,
+            self.dense,
+            self.sharp,
+            quads=self.quads,
+            iterations=self.iterations,
+            progress=progress,
+        )
+        budget = _quantisation_budget(self.tolerance, _fit_rms(fitted, self.dense, self.seed))
+        data, bits, decoded = _encode(fitted, budget, self.dense, self.metadata)
+        dist = _measure(decoded, self.dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, self.seed)
+        return _Candidate(n_faces, decoded, data, bits, dist)
+
+
 def _lattice_at(
     history: QemHistory,
     n_faces: int,
@@ -502,13 +536,11 @@ def convert_with_report(
     history = simplify(
         v, f, min(start, len(f)), intermediate_faces=max(6 * start, 2000), progress=progress
     )
+    search = _Search(v, f, dense, sharp, quads, iterations, tolerance, metadata, seed)
 
     def attempt(hist: QemHistory, n: int) -> _Candidate:
         report(f"faces {n}", 0.0)
-        fitted = _lattice_at(
-            hist, n, dense, sharp, quads=quads, iterations=iterations, progress=progress
-        )
-        candidate = _quantised(fitted, n, dense, tolerance, metadata, seed)
+        candidate = search.candidate(hist, n, progress)
         tries.append((n, candidate.distance.rel_rms))
         return candidate
 
@@ -540,9 +572,7 @@ def convert_with_report(
             n = min(cap, int(n * min(max(1.1 * ratio**1.1, 1.25), 3.0)))
         best = best or closest
     assert best is not None
-    refined = _refine(
-        best, history, v, f, dense, sharp, quads, iterations, metadata, seed, tolerance
-    )
+    refined = _refine(best, history, search)
     if (
         refined.distance.rel_hausdorff < best.distance.rel_hausdorff
         and refined.distance.rel_rms
@@ -550,23 +580,7 @@ def convert_with_report(
     ):
         best = refined
     if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
-        best = _tighten_hausdorff(
-            best,
-            history,
-            v,
-            f,
-            dense,
-            sharp,
-            quads,
-            iterations,
-            metadata,
-            seed,
-            tolerance,
-            hausdorff,
-            cap,
-            report,
-            tries,
-        )
+        best = _tighten_hausdorff(best, history, search, hausdorff, cap, report, tries)
     report("measure", 0.0)
     final = _measure(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
     report("measure", 1.0)
@@ -596,30 +610,15 @@ def convert_with_report(
     return ConversionResult(mesh, best.data, rep)
 
 
-def _refine(
-    best, history, v, f, dense, sharp, quads, iterations, metadata, seed, tolerance
-) -> _Candidate:
+def _refine(best: _Candidate, history: QemHistory, search: _Search) -> _Candidate:
     """Error-driven second pass: re-run the collapses with quadrics scaled up where the first
     lattice left large errors, so that ridges and process tips keep more vertices."""
+    v, f = search.v, search.f
     importance = _error_importance(best.mesh, v)
     again = simplify(
         history.vertices, history.faces, best.tri_faces, quadric_mesh=(v, f), importance=importance
     )
-    fitted = _lattice_at(
-        again, best.tri_faces, dense, sharp, quads=quads, iterations=iterations, progress=None
-    )
-    return _quantised(fitted, best.tri_faces, dense, tolerance, metadata, seed)
-
-
-def _quantised(
-    fitted: LatticeMesh, tri_faces: int, dense: DenseTarget, tolerance, metadata, seed: int
-) -> _Candidate:
-    """The fitted lattice encoded with the fewest bits its error budget allows, decoded and
-    measured (what a .lat reader gets)."""
-    budget = _quantisation_budget(tolerance, _fit_rms(fitted, dense, seed))
-    data, bits, decoded = _encode(fitted, budget, dense, metadata)
-    dist = _measure(decoded, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, seed)
-    return _Candidate(tri_faces, decoded, data, bits, dist)
+    return search.candidate(again, best.tri_faces)
 
 
 def _error_importance(mesh: LatticeMesh, v: np.ndarray) -> np.ndarray:
@@ -633,21 +632,13 @@ def _error_importance(mesh: LatticeMesh, v: np.ndarray) -> np.ndarray:
 
 
 def _tighten_hausdorff(
-    best,
-    history,
-    v,
-    f,
-    dense,
-    sharp,
-    quads,
-    iterations,
-    metadata,
-    seed,
-    tolerance,
-    hausdorff,
-    cap,
-    report,
-    tries,
+    best: _Candidate,
+    history: QemHistory,
+    search: _Search,
+    hausdorff: float,
+    cap: int,
+    report: ProgressFn,
+    tries: list[tuple[int, float]],
 ) -> _Candidate:
     """More faces, spent where the worst errors are, until the Hausdorff bound is met.
 
@@ -656,6 +647,7 @@ def _tighten_hausdorff(
     map alone lets a fixed region fall back). Returns the first candidate within the bound (and
     the RMS tolerance), else the one with the smallest Hausdorff distance.
     """
+    v, f, tolerance = search.v, search.f, search.tolerance
     importance = np.ones(len(v))
     candidate, closest, n = best, best, best.tri_faces
     for step in range(HAUSDORFF_STEPS):
@@ -669,10 +661,7 @@ def _tighten_hausdorff(
         again = simplify(
             history.vertices, history.faces, n, quadric_mesh=(v, f), importance=importance
         )
-        fitted = _lattice_at(
-            again, n, dense, sharp, quads=quads, iterations=iterations, progress=None
-        )
-        candidate = _quantised(fitted, n, dense, tolerance, metadata, seed)
+        candidate = search.candidate(again, n)
         dist = candidate.distance
         tries.append((n, dist.rel_rms))
         if dist.rel_hausdorff < closest.distance.rel_hausdorff:
