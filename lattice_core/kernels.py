@@ -94,6 +94,24 @@ def control_points(indptr, indices, data, source, vertices, out):  # pragma: no 
 
 
 @_jit
+def _cross(ux, uy, uz, vx, vy, vz):  # pragma: no cover - compiled
+    """du x dv and its squared length."""
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    return nx, ny, nz, nx * nx + ny * ny + nz * nz
+
+
+@_jit
+def _unit_if(nx, ny, nz, length2, ok):  # pragma: no cover - compiled
+    """The normal made unit where ``ok``, else as it is (for the caller's fallbacks)."""
+    if ok:
+        inverse = 1.0 / math.sqrt(length2)
+        return nx * inverse, ny * inverse, nz * inverse
+    return nx, ny, nz
+
+
+@_jit
 def _frame(ux, uy, uz, vx, vy, vz, threshold, floor):  # pragma: no cover - compiled
     """(normal x, y, z, usable, weak) of one sample's frame du, dv.
 
@@ -101,18 +119,11 @@ def _frame(ux, uy, uz, vx, vy, vz, threshold, floor):  # pragma: no cover - comp
     ``floor``; the normal is then unit, otherwise left as du x dv for the caller's fallbacks.
     weak: |du x dv|^2 <= 1e-6 (|du| + |dv|)^4, where the exact corner normal is preferred.
     """
-    nx = uy * vz - uz * vy
-    ny = uz * vx - ux * vz
-    nz = ux * vy - uy * vx
-    length2 = nx * nx + ny * ny + nz * nz
+    nx, ny, nz, length2 = _cross(ux, uy, uz, vx, vy, vz)
     scale = math.sqrt(ux * ux + uy * uy + uz * uz) + math.sqrt(vx * vx + vy * vy + vz * vz)
     scale4 = scale * scale * scale * scale
     usable = length2 > threshold * scale4 and length2 > 0.0 and scale > floor
-    if usable:
-        inverse = 1.0 / math.sqrt(length2)
-        nx *= inverse
-        ny *= inverse
-        nz *= inverse
+    nx, ny, nz = _unit_if(nx, ny, nz, length2, usable)
     return nx, ny, nz, usable, length2 <= 1e-6 * scale4
 
 
@@ -167,16 +178,9 @@ def inner_frames(
         for k in range(K):
             ux, uy, uz = grid[rx, K + k], grid[ry, K + k], grid[rz, K + k]
             vx, vy, vz = grid[rx, 2 * K + k], grid[ry, 2 * K + k], grid[rz, 2 * K + k]
-            nx = uy * vz - uz * vy
-            ny = uz * vx - ux * vz
-            nz = ux * vy - uy * vx
-            length2 = nx * nx + ny * ny + nz * nz
+            nx, ny, nz, length2 = _cross(ux, uy, uz, vx, vy, vz)
             ok = length2 > limit
-            if ok:
-                inverse = 1.0 / math.sqrt(length2)
-                nx *= inverse
-                ny *= inverse
-                nz *= inverse
+            nx, ny, nz = _unit_if(nx, ny, nz, length2, ok)
             points[p, k, 0] = grid[rx, k]
             points[p, k, 1] = grid[ry, k]
             points[p, k, 2] = grid[rz, k]
