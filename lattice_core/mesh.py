@@ -44,10 +44,7 @@ class LatticeMesh:
     ) -> None:
         vertices = _check_vertices(vertices)
         if isinstance(faces, Topology):
-            if faces.n_vertices != len(vertices):
-                raise LatticeMeshError(
-                    f"topology has {faces.n_vertices} vertices but {len(vertices)} positions given"
-                )
+            _check_count(faces, vertices)
             topology = faces
         else:
             topology = build_topology(faces, len(vertices), fix_orientation=fix_orientation)
@@ -100,10 +97,7 @@ class LatticeMesh:
     def with_vertices(self, vertices: np.ndarray) -> LatticeMesh:
         """Same topology and weights, new positions (validated; the weights already are)."""
         vertices = _check_vertices(vertices)
-        if len(vertices) != self.n_vertices:
-            raise LatticeMeshError(
-                f"topology has {self.n_vertices} vertices but {len(vertices)} positions given"
-            )
+        _check_count(self.topology, vertices)
         _check_degenerate_faces(vertices, self.topology)
         mesh = object.__new__(LatticeMesh)
         mesh.topology = self.topology
@@ -139,6 +133,13 @@ def _check_vertices(vertices) -> np.ndarray:
     if len(bad):
         raise LatticeMeshError(f"vertex {bad[0]} is not finite: {array[bad[0]].tolist()}")
     return array
+
+
+def _check_count(topology: Topology, vertices: np.ndarray) -> None:
+    if topology.n_vertices != len(vertices):
+        raise LatticeMeshError(
+            f"topology has {topology.n_vertices} vertices but {len(vertices)} positions given"
+        )
 
 
 def _check_vertex_weights(weights, n_vertices: int) -> np.ndarray:

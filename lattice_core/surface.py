@@ -171,7 +171,7 @@ class LatticeSurface:
     def tessellate(self, n: int, *, dtype: type = np.float64) -> TriangleMesh:
         """Watertight triangle mesh at tessellation number n >= 1 (2 n^2 triangles per patch).
 
-        ``dtype=np.float32`` computes and returns single precision (about 2x faster, ~1e-7
+        ``dtype=np.float32`` computes and returns single precision (1.4-2x faster, ~1e-7
         relative error): enough for rendering; float64 (default) is the reference.
 
         Positions and du, dv come from dense products of the plan's Gregory bases with the
