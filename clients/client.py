@@ -169,7 +169,6 @@ class SessionClient:
         shared: SharedScenes | None = None,
     ) -> None:
         self._player = player
-        self._apply_record = apply if shared is None else shared.apply
         self._shared = shared
         self._attached = False
         if player is not None:
@@ -557,7 +556,8 @@ class SessionClient:
                 self._request_resync()
                 return
             try:
-                scene = self._apply_record(self.scene, record)
+                shared = self._shared
+                scene = (apply if shared is None else shared.apply)(self.scene, record)
             except OpRejected as exc:
                 # The server applied this record, so the mirror has diverged from it: never
                 # keep a diverged mirror (nor die), count it and take a fresh snapshot.
