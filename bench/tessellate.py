@@ -9,6 +9,13 @@ at n = 4, 8, 16:
 * VTK's Loop subdivision (``pyvista.PolyData.subdivide(k, "loop")``) and
   ``trimesh.remesh.subdivide_loop`` at the level k giving about the same number of triangles.
 
+Loop multiplies triangles by 4 per level, so the counts match only roughly: exactly for quads
+(2 n^2 triangles per sub-patch, 4 sub-patches per quad, against 2 * 4^k), but a lattice
+triangle gives us 6 n^2 triangles and Loop 4^k, 1.5 times fewer. The ratios are therefore
+taken on throughput, output vertices per second, which is the time ratio where the counts are
+equal; the time ratios are printed too. The generated lattices come as all quads (counts equal)
+and as a mix with triangles (ours 1.25 times larger).
+
 All timings single-threaded (OPENBLAS_NUM_THREADS=1, as VTK's filter is), best of several runs.
 Targets (issue 2): cold at least as fast as VTK's Loop; warm at least 20x faster than it.
 
@@ -39,8 +46,10 @@ DATA = Path(
 )
 
 
-def generated_lattice(nu: int = 36, nv: int = 20, seed: int = 3) -> lc.LatticeMesh:
-    """A bumpy torus of quads with every other quad split into triangles (~1,000 faces)."""
+def generated_lattice(
+    nu: int = 36, nv: int = 20, seed: int = 3, triangles: bool = True
+) -> lc.LatticeMesh:
+    """A bumpy torus of quads; with ``triangles``, every other quad split in two (~1,000 faces)."""
     a = 2 * np.pi * np.arange(nu) / nu
     b = 2 * np.pi * np.arange(nv) / nv
     A, B = np.meshgrid(a, b, indexing="ij")
@@ -58,7 +67,8 @@ def generated_lattice(nu: int = 36, nv: int = 20, seed: int = 3) -> lc.LatticeMe
     for i in range(nu):
         for j in range(nv):
             q = [idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)]
-            faces += [q] if (i + j) % 2 else [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]
+            split = triangles and (i + j) % 2 == 0
+            faces += [[q[0], q[1], q[2]], [q[0], q[2], q[3]]] if split else [q]
     return lc.LatticeMesh(vertices, faces)
 
 
@@ -88,7 +98,10 @@ def main() -> int:
         meshes.append(("spot control mesh", lc.load(spot)))
     else:
         print(f"(spot control mesh skipped: {spot} not present)")
-    meshes.append(("generated 1,080-face lattice", generated_lattice()))
+    meshes.append(
+        ("generated 1,080-quad lattice", generated_lattice(nu=36, nv=30, triangles=False))
+    )
+    meshes.append(("generated 1,080-face mixed lattice", generated_lattice()))
     rng = np.random.default_rng(0)
     rows = []
     for name, mesh in meshes:
@@ -129,6 +142,7 @@ def main() -> int:
                     len(tri.vertices),
                     k,
                     vtk_out.n_cells,
+                    vtk_out.n_points,
                     t_cold,
                     t_warm,
                     t_warm32,
@@ -137,22 +151,28 @@ def main() -> int:
                 )
             )
     header = (
-        f"{'mesh':30s} {'n':>3s} {'tris':>8s} {'verts':>8s} {'loop k':>6s} {'loop tris':>9s} "
+        f"{'mesh':34s} {'n':>3s} {'tris':>8s} {'verts':>8s} {'k':>2s} {'loop tris':>9s} "
         f"{'cold ms':>8s} {'warm ms':>8s} {'f32 ms':>7s} {'vtk ms':>8s} {'trimesh ms':>10s} "
-        f"{'cold Mv/s':>9s} {'warm Mv/s':>9s} {'vtk/cold':>8s} {'vtk/warm':>8s} {'vtk/f32':>7s} "
-        f"{'tm/warm':>8s}"
+        f"{'cold Mv/s':>9s} {'f32 Mv/s':>9s} {'vtk Mv/s':>8s} "
+        f"{'cold x':>6s} {'warm x':>6s} {'f32 x':>6s} {'tm/warm':>8s} {'time: f32':>9s}"
     )
     print(header)
     print("-" * len(header))
-    for name, n, tris, verts, k, ltris, tc, tw, tw32, tv, tt in rows:
+    for name, n, tris, verts, k, ltris, lverts, tc, tw, tw32, tv, tt in rows:
+        vtk_rate = lverts / tv
         print(
-            f"{name:30s} {n:3d} {tris:8d} {verts:8d} {k:6d} {ltris:9d} {tc * 1e3:8.1f} "
+            f"{name:34s} {n:3d} {tris:8d} {verts:8d} {k:2d} {ltris:9d} {tc * 1e3:8.1f} "
             f"{tw * 1e3:8.2f} {tw32 * 1e3:7.2f} {tv * 1e3:8.1f} {tt * 1e3:10.1f} "
-            f"{verts / tc / 1e6:9.2f} {verts / tw / 1e6:9.2f} "
-            f"{tv / tc:8.2f} {tv / tw:8.1f} {tv / tw32:7.1f} {tt / tw:8.1f}"
+            f"{verts / tc / 1e6:9.2f} {verts / tw32 / 1e6:9.2f} {vtk_rate / 1e6:8.2f} "
+            f"{verts / tc / vtk_rate:6.2f} {verts / tw / vtk_rate:6.1f} "
+            f"{verts / tw32 / vtk_rate:6.1f} {tt / tw * verts / lverts:8.1f} {tv / tw32:9.1f}"
         )
-    print("\nwarm = float64 reference; f32 = tessellate(n, dtype=np.float32), the render path")
-    print("targets: vtk/cold >= 1 (cold at least as fast as VTK Loop), vtk/warm >= 20")
+    print(
+        "\nwarm = float64 reference; f32 = tessellate(n, dtype=np.float32), the render path."
+        "\ncold x, warm x, f32 x: our output vertices per second over VTK Loop's (vtk Mv/s);"
+        "\ntm/warm: the same for trimesh's Loop against our float64; time: f32 = VTK ms / f32 ms."
+    )
+    print("targets: cold x >= 1 (cold at least as fast as VTK Loop), warm x >= 20")
     return 0
 
 
