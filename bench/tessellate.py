@@ -16,6 +16,9 @@ taken on throughput, output vertices per second, which is the time ratio where t
 equal; the time ratios are printed too. The generated lattices come as all quads (counts equal)
 and as a mix with triangles (ours 1.25 times larger).
 
+VTK's Loop filter returns float32 points (also from float64 input, as here), so the float32
+path, which renders, is the like-for-like comparison; the float64 reference is shown beside it.
+
 All timings single-threaded (OPENBLAS_NUM_THREADS=1, as VTK's filter is), best of several runs.
 Targets (issue 2): cold at least as fast as VTK's Loop; warm at least 20x faster than it.
 
@@ -104,6 +107,7 @@ def main() -> int:
     meshes.append(("generated 1,080-face mixed lattice", generated_lattice()))
     rng = np.random.default_rng(0)
     rows = []
+    vtk_dtypes: set[str] = set()
     for name, mesh in meshes:
         v, f = triangulated(mesh)
         poly = pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
@@ -130,6 +134,7 @@ def main() -> int:
                 5,
             ) / len(moved)
             vtk_out = poly.subdivide(k, "loop")
+            vtk_dtypes.add(str(vtk_out.points.dtype))
             t_vtk = best_of(lambda poly=poly, k=k: poly.subdivide(k, "loop"), 3)
             t_tm = best_of(
                 lambda v=v, f=f, k=k: trimesh.remesh.subdivide_loop(v, f, iterations=k), 2
@@ -172,7 +177,8 @@ def main() -> int:
         "\ncold x, warm x, f32 x: our output vertices per second over VTK Loop's (vtk Mv/s);"
         "\ntm/warm: the same for trimesh's Loop against our float64; time: f32 = VTK ms / f32 ms."
     )
-    print("targets: cold x >= 1 (cold at least as fast as VTK Loop), warm x >= 20")
+    print(f"VTK Loop output points: {', '.join(sorted(vtk_dtypes))}")
+    print("targets: cold x >= 1 (cold as fast as VTK Loop); f32 x >= 20 (warm, like for like)")
     return 0
 
 

@@ -201,7 +201,8 @@ DS_DEVIATION = {
     # are strongly non-planar (mode-2 Fourier content ~0.5 of mode 1), which the Gregory
     # boundary cubics see only through their mode-1 handles. Worst: the curve from the E-face
     # of edge 12-96 to vertex 12's hexagon, where the limit normal turns 95.6 deg in 0.05 and
-    # the patch misses by 15.8 deg; distances stay within bounds.
+    # the patch misses by 15.8 deg; distances stay within bounds. bench/spot_normals.py shows
+    # that no choice of face points fixes it: the shared curves are what limit the normals.
     "spot_control_mesh": (4, 8.47e-4, 15.8),
 }
 NORMAL_BOUND_DEG = {"spot_control_mesh": 16.0}
