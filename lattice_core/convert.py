@@ -13,8 +13,9 @@ Pipeline of :func:`convert_with_report`:
 5. Iterated closest-point fitting (:func:`fit_to_dense`), both directions, point-to-plane plus a
    little point-to-point, with a decaying umbrella regulariser.
 6. Quantisation by the codec with the fewest position bits that keep the surface within a
-   small share of the error budget; the returned mesh is the decoded one, so the report
-   describes exactly what the ``.lat`` file holds.
+   small share of the error budget; with a tolerance, the grid then coarsens while the
+   measured distances stay within the bounds (:func:`_coarsest_grid`). The returned mesh is the
+   decoded one, so the report describes exactly what the ``.lat`` file holds.
 
 With a ``tolerance`` (wanted symmetric RMS distance relative to the input's bounding-box
 diagonal) the face count is searched: start coarse, predict the next count from the measured
@@ -28,6 +29,7 @@ are where the maximum sits, at 5-8x the RMS).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -41,6 +43,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from lattice_core import codec
 from lattice_core.clean import CleanReport, clean_mesh
 from lattice_core.distance import (
     ClosestPointQuery,
@@ -82,6 +85,13 @@ HAUSDORFF_STEPS = 8
 # RMS relative to the diagonal times the face count, typical of the dense references
 # (fit-feasibility.md); only seeds the search.
 RMS_TIMES_FACES = 0.35
+# The coarsest grid: bisection on the logarithm of the grid step, between the chosen grid and
+# one GRID_RANGE times coarser, with one measurement per step; a step is kept when the
+# search's measurement is within GRID_MARGIN of the bounds (the report's finer measurement
+# differs by about 0.3 %, and it has the last word).
+GRID_STEPS = 5
+GRID_RANGE = 4.0
+GRID_MARGIN = 0.99
 
 
 @dataclass(frozen=True)
@@ -296,7 +306,11 @@ def _solve_point_to_plane(rows, targets, normals, weights, LtL, mu, lam, X0):
 
 @dataclass(frozen=True)
 class _Candidate:
+    """One encoded lattice: ``fitted`` before quantisation (in the codec's canonical order),
+    ``mesh`` as decoded from ``data``, and its distances as the search measures them."""
+
     tri_faces: int
+    fitted: LatticeMesh
     mesh: LatticeMesh
     data: bytes
     bits: int
@@ -332,9 +346,25 @@ class _Search:
             progress=progress,
         )
         budget = _quantisation_budget(self.tolerance, _fit_rms(fitted, self.dense, self.seed))
-        data, bits, decoded = _encode(fitted, budget, self.dense, self.metadata)
-        dist = _measure(decoded, self.dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, self.seed)
-        return _Candidate(n_faces, decoded, data, bits, dist)
+        canonical = codec.canonical_order(fitted)
+        data, bits, decoded = _encode(canonical, budget, self.dense, self.metadata)
+        return _Candidate(n_faces, canonical, decoded, data, bits, self.measure(decoded))
+
+    def measure(self, mesh: LatticeMesh) -> SurfaceDistance:
+        return _measure(mesh, self.dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, self.seed)
+
+    def on_grid(self, candidate: _Candidate, max_error: float) -> _Candidate | None:
+        """``candidate``'s lattice on the grid whose vertex error is ``max_error`` (model
+        units), measured; None where the grid snaps a thin control face flat."""
+        data = codec.encode(candidate.fitted, tolerance=max_error, metadata=self.metadata)
+        try:
+            decoded, info = codec.decode_with_info(data)
+        except codec.CodecError:
+            return None
+        return dataclasses.replace(
+            candidate, mesh=decoded, data=data, bits=info.position_bits,
+            distance=self.measure(decoded),
+        )  # fmt: skip
 
 
 def _lattice_at(
@@ -385,18 +415,16 @@ def _quantisation_budget(tolerance: float | None, fit_rms: float) -> float:
 
 
 def _encode(
-    mesh: LatticeMesh, budget: float, dense: DenseTarget, metadata
+    canonical: LatticeMesh, budget: float, dense: DenseTarget, metadata
 ) -> tuple[bytes, int, LatticeMesh]:
     """Fewest position bits whose quantisation moves the surface by <= ``budget`` x diagonal (RMS).
 
-    The mesh is put in the codec's canonical order first (no permutation is stored), so the
-    decoded mesh has the same numbering and the surface displacement is measured vertex by
-    vertex on the tessellation (an upper bound of the change in distance to the data).
+    The mesh is in the codec's canonical order (no permutation is stored), so the decoded mesh
+    has the same numbering and the surface displacement is measured vertex by vertex on the
+    tessellation (an upper bound of the change in distance to the data).
     """
-    from lattice_core import codec
     from lattice_core.surface import round_mesh
 
-    canonical = codec.canonical_order(mesh)
     T = round_mesh(canonical).tessellation_matrix(FIT_TESSELLATION)
     budget = budget * dense.diagonal
     reference = T @ canonical.vertices
@@ -581,8 +609,19 @@ def convert_with_report(
         best = refined
     if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
         best = _tighten_hausdorff(best, history, search, hausdorff, cap, report, tries)
+    if tolerance is not None:
+        report("grid", 0.0)
+        coarser = _coarsest_grid(best, search, hausdorff)
+        report("grid", 1.0)
     report("measure", 0.0)
     final = _measure(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
+    if tolerance is not None and coarser is not best:
+        # The report's measurement has the last word: keep the coarser grid only within bounds.
+        on_coarser = _measure(coarser.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
+        if on_coarser.rel_rms <= tolerance and (
+            hausdorff is None or on_coarser.rel_hausdorff <= max(hausdorff, final.rel_hausdorff)
+        ):
+            best, final = coarser, on_coarser
     report("measure", 1.0)
     mesh = best.mesh
     sizes = np.bincount(mesh.topology.face_sizes)
@@ -671,6 +710,41 @@ def _tighten_hausdorff(
             return candidate
     report("hausdorff", 1.0)
     return closest
+
+
+def _coarsest_grid(best: _Candidate, search: _Search, hausdorff: float | None) -> _Candidate:
+    """``best`` on the coarsest quantisation grid whose measured distances stay within bounds.
+
+    The grid of a candidate comes from a proxy: how far quantisation moves the tessellation's
+    vertices. The tolerance is about the distance to the data, which noise along the surface
+    hardly changes, so the proxy is conservative (on the mandible at 0.1 %, one bit coarser
+    still measured 0.099 %). Bisection on the logarithm of the grid step, GRID_STEPS
+    measurements; a grid is kept only with its RMS within GRID_MARGIN of the tolerance and,
+    with a Hausdorff bound, its Hausdorff distance within GRID_MARGIN of the larger of the
+    bound and ``best``'s own (a grid never undoes what the bound bought).
+    """
+    tolerance = search.tolerance
+    assert tolerance is not None
+    max_hausdorff = max(hausdorff or 0.0, best.distance.rel_hausdorff)
+
+    def within(distance: SurfaceDistance) -> bool:
+        return distance.rel_rms <= GRID_MARGIN * tolerance and (
+            hausdorff is None or distance.rel_hausdorff <= GRID_MARGIN * max_hausdorff
+        )
+
+    if not within(best.distance):
+        return best
+    fine = codec.position_error(best.fitted, position_bits=best.bits)
+    coarse = GRID_RANGE * fine
+    kept = best
+    for _ in range(GRID_STEPS):
+        middle = math.sqrt(fine * coarse)
+        trial = search.on_grid(best, middle)
+        if trial is not None and within(trial.distance) and len(trial.data) < len(kept.data):
+            fine, kept = middle, trial
+        else:
+            coarse = middle
+    return kept
 
 
 def _fit_rms(mesh: LatticeMesh, dense: DenseTarget, seed: int) -> float:

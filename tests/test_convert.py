@@ -1,6 +1,7 @@
 """Dense mesh -> Lattice conversion on generated shapes: tolerance reached, topology kept,
 report consistent with the .lat bytes, clear errors for bad input, the CLI."""
 
+import importlib
 import json
 
 import numpy as np
@@ -12,6 +13,9 @@ from lattice_core.cli import main
 from lattice_core.convert import convert, convert_with_report, read_dense
 from lattice_core.features import merge_quads, sharp_edges
 from tests.test_simplify import genus_two
+
+# lattice_core.convert is also the name of the function the package exports
+convert_module = importlib.import_module("lattice_core.convert")
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +48,17 @@ def test_sphere_reaches_the_tolerance_and_the_report_matches_the_file(sphere):
     assert loose.reached and loose.bytes <= rep.bytes
 
 
+def test_the_grid_coarsens_while_the_measured_rms_holds(sphere, monkeypatch):
+    coarsened = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
+    monkeypatch.setattr(convert_module, "GRID_STEPS", 0)  # the proxy's grid alone
+    proxy = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
+    assert coarsened.report.reached and coarsened.report.rel_rms <= 1e-3
+    assert coarsened.mesh.n_faces == proxy.mesh.n_faces
+    assert len(coarsened.data) < len(proxy.data)
+    fine = codec.decode_with_info(proxy.data)[1].grid_step
+    assert codec.decode_with_info(coarsened.data)[1].grid_step > 1.1 * fine
+
+
 @pytest.fixture(scope="module")
 def sphere_with_a_tip():
     """A sphere with one narrow process (a Gaussian bump): where the maximum error sits."""
@@ -57,7 +72,9 @@ def sphere_with_a_tip():
 @pytest.mark.slow
 def test_a_hausdorff_bound_spends_faces_at_the_tip(sphere_with_a_tip):
     rms_only = convert_with_report(*sphere_with_a_tip, tolerance=3e-3, n_samples=10_000).report
-    bound = 0.7 * rms_only.rel_hausdorff
+    # Without a bound the grid coarsens to the RMS tolerance, which alone meets 0.7x of its
+    # own Hausdorff distance again; 0.6x needs more faces.
+    bound = 0.6 * rms_only.rel_hausdorff
     bounded = convert_with_report(
         *sphere_with_a_tip, tolerance=3e-3, hausdorff=bound, n_samples=10_000
     ).report
