@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import os
 import sys
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -46,14 +45,9 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def limit_samples(surface: lc.LatticeSurface) -> tuple[np.ndarray, np.ndarray]:
     """Exact limit points and normals: face centroids of M1 refined by plain Doo-Sabin."""
     st = surface.stencil
+    m1_faces = [f.tolist() for f in st.m1.faces()]
     vertices = st.m1_point @ surface.mesh.vertices
-    faces = [f.tolist() for f in st.m1.faces()]
-    for _ in range(EXTRA_LEVELS):
-        vertices, faces = doo_sabin.subdivide(vertices, faces)
-    edges = Counter(tuple(sorted(e)) for f in faces for e in zip(f, f[1:] + f[:1], strict=True))
-    boundary = {v for e, c in edges.items() if c == 1 for v in e}
-    inner = [f for f in faces if not boundary.intersection(f)]
-    return doo_sabin.face_centroids_and_normals(vertices, inner)
+    return doo_sabin.interior_limit_samples(vertices, m1_faces, EXTRA_LEVELS)
 
 
 def best_patch(control, u, v, points, normals, mu):

@@ -8,6 +8,8 @@ exact limit points; their Fourier tangents span the exact limit tangent plane).
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 
@@ -69,3 +71,14 @@ def face_centroids_and_normals(vertices: np.ndarray, faces: list[list[int]]):
         nrm.append(np.cross(np.cos(t) @ y, np.sin(t) @ y))
     nrm = np.array(nrm)
     return np.array(cen), nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+
+def interior_limit_samples(vertices: np.ndarray, faces: list[list[int]], levels: int):
+    """Exact limit points and normals after ``levels`` more plain steps: the centroids of the
+    refined faces that touch no boundary (next to a boundary the ghost ring rules)."""
+    for _ in range(levels):
+        vertices, faces = subdivide(vertices, faces)
+    edges = Counter(tuple(sorted(e)) for f in faces for e in zip(f, f[1:] + f[:1], strict=True))
+    boundary = {v for e, c in edges.items() if c == 1 for v in e}
+    inner = [f for f in faces if not boundary.intersection(f)]
+    return face_centroids_and_normals(vertices, inner)

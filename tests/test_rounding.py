@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections import Counter
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -212,14 +210,10 @@ DS_DEVIATION_LEVEL4 = {"jittered_icosphere": (4.09e-4, 2.01), "torus_triangles":
 def _refined_limit_samples(surface: lc.LatticeSurface, extra_levels: int):
     """Exact limit points and normals from plain DS on M1 (with its ghost ring for open meshes)."""
     st = surface.stencil
-    vertices = st.m1_point @ surface.mesh.vertices
-    faces = [f.tolist() for f in st.m1.faces()]
-    for _ in range(extra_levels):
-        vertices, faces = doo_sabin.subdivide(vertices, faces)
-    edges = Counter(tuple(sorted(e)) for f in faces for e in zip(f, f[1:] + f[:1], strict=True))
-    boundary = {v for e, c in edges.items() if c == 1 for v in e}
-    inner = [f for f in faces if not boundary.intersection(f)]
-    return doo_sabin.face_centroids_and_normals(vertices, inner)
+    m1_faces = [f.tolist() for f in st.m1.faces()]
+    return doo_sabin.interior_limit_samples(
+        st.m1_point @ surface.mesh.vertices, m1_faces, extra_levels
+    )
 
 
 @pytest.mark.parametrize("name", sorted(DS_DEVIATION))
