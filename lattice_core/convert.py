@@ -609,13 +609,12 @@ def convert_with_report(
         best = refined
     if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
         best = _tighten_hausdorff(best, history, search, hausdorff, cap, report, tries)
-    if tolerance is not None:
-        report("grid", 0.0)
-        coarser = _coarsest_grid(best, search, hausdorff)
-        report("grid", 1.0)
+    report("grid", 0.0)
+    coarser = best if tolerance is None else _coarsest_grid(best, search, hausdorff)
+    report("grid", 1.0)
     report("measure", 0.0)
     final = _measure(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
-    if tolerance is not None and coarser is not best:
+    if coarser is not best:
         # The report's measurement has the last word: keep the coarser grid only within bounds.
         on_coarser = _measure(coarser.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
         if on_coarser.rel_rms <= tolerance and (
