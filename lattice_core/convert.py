@@ -682,31 +682,49 @@ def _tighten_hausdorff(
 
     Each step grows the face count by HAUSDORFF_GROWTH and re-runs the collapses with quadrics
     scaled by the largest importance any lattice tried so far gave each dense vertex (a fresh
-    map alone lets a fixed region fall back). Returns the first candidate within the bound (and
-    the RMS tolerance), else the one with the smallest Hausdorff distance.
+    map alone lets a fixed region fall back). The first count within the bound (and the RMS
+    tolerance) may overshoot by up to that factor, so one count halfway back (geometrically) is
+    tried too and kept if it is within the bounds and smaller. Without any count within the
+    bound, returns the candidate with the smallest Hausdorff distance.
     """
     v, f, tolerance = search.v, search.f, search.tolerance
     importance = np.ones(len(v))
-    candidate, closest, n = best, best, best.tri_faces
-    for step in range(HAUSDORFF_STEPS):
-        n = int(n * HAUSDORFF_GROWTH)
-        if n > cap:
-            break
-        report("hausdorff", step / HAUSDORFF_STEPS)
-        importance = np.maximum(importance, _error_importance(candidate.mesh, v))
+
+    def collapsed_to(n: int) -> _Candidate:
+        nonlocal history
         if n > history.max_faces:
             history = simplify(v, f, n, intermediate_faces=6 * n)
         again = simplify(
             history.vertices, history.faces, n, quadric_mesh=(v, f), importance=importance
         )
         candidate = search.candidate(again, n)
+        tries.append((n, candidate.distance.rel_rms))
+        return candidate
+
+    def within(candidate: _Candidate) -> bool:
         dist = candidate.distance
-        tries.append((n, dist.rel_rms))
-        if dist.rel_hausdorff < closest.distance.rel_hausdorff:
+        return dist.rel_hausdorff <= hausdorff and (tolerance is None or dist.rel_rms <= tolerance)
+
+    candidate, closest = best, best
+    failed = n = best.tri_faces
+    for step in range(HAUSDORFF_STEPS):
+        n = int(n * HAUSDORFF_GROWTH)
+        if n > cap:
+            break
+        report("hausdorff", step / HAUSDORFF_STEPS)
+        importance = np.maximum(importance, _error_importance(candidate.mesh, v))
+        candidate = collapsed_to(n)
+        if candidate.distance.rel_hausdorff < closest.distance.rel_hausdorff:
             closest = candidate
-        if dist.rel_hausdorff <= hausdorff and (tolerance is None or dist.rel_rms <= tolerance):
+        if within(candidate):
+            middle = int(math.sqrt(failed * n))
+            if failed < middle < n:
+                trial = collapsed_to(middle)
+                if within(trial) and len(trial.data) < len(candidate.data):
+                    candidate = trial
             report("hausdorff", 1.0)
             return candidate
+        failed = n
     report("hausdorff", 1.0)
     return closest
 
