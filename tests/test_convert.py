@@ -81,6 +81,10 @@ def test_a_hausdorff_bound_spends_faces_at_the_tip(sphere_with_a_tip):
     assert bounded.reached and bounded.hausdorff_bound == bound
     assert bounded.rel_hausdorff <= bound and bounded.rel_rms <= 3e-3
     assert bounded.lattice_faces > rms_only.lattice_faces
+    # The growth steps overshoot by up to 1.15x: after the count that met the bound, one
+    # halfway back to the last count that did not.
+    steps = [rms_only.tries[-1][0]] + [n for n, _ in bounded.tries[len(rms_only.tries) :]]
+    assert steps[-2] > steps[-1] > steps[-3]
     with pytest.raises(LatticeMeshError, match="hausdorff must be in"):
         convert(*sphere_with_a_tip, tolerance=3e-3, hausdorff=1.5)
 
