@@ -317,6 +317,19 @@ class _Candidate:
     distance: SurfaceDistance
 
 
+def _within_bounds(
+    distance: SurfaceDistance,
+    tolerance: float | None,
+    max_hausdorff: float | None,
+    margin: float = 1.0,
+) -> bool:
+    """RMS within ``margin`` x tolerance and Hausdorff distance within ``margin`` x
+    ``max_hausdorff`` (relative; None means no bound)."""
+    return (tolerance is None or distance.rel_rms <= margin * tolerance) and (
+        max_hausdorff is None or distance.rel_hausdorff <= margin * max_hausdorff
+    )
+
+
 @dataclass(frozen=True, eq=False)
 class _Search:
     """What every candidate lattice of one conversion is fitted to and encoded with."""
@@ -617,9 +630,8 @@ def convert_with_report(
     if coarser is not best:
         # The report's measurement has the last word: keep the coarser grid only within bounds.
         on_coarser = _measure(coarser.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
-        if on_coarser.rel_rms <= tolerance and (
-            hausdorff is None or on_coarser.rel_hausdorff <= max(hausdorff, final.rel_hausdorff)
-        ):
+        cap = None if hausdorff is None else max(hausdorff, final.rel_hausdorff)
+        if _within_bounds(on_coarser, tolerance, cap):
             best, final = coarser, on_coarser
     report("measure", 1.0)
     mesh = best.mesh
@@ -702,8 +714,7 @@ def _tighten_hausdorff(
         return candidate
 
     def within(candidate: _Candidate) -> bool:
-        dist = candidate.distance
-        return dist.rel_hausdorff <= hausdorff and (tolerance is None or dist.rel_rms <= tolerance)
+        return _within_bounds(candidate.distance, tolerance, hausdorff)
 
     candidate, closest = best, best
     failed = n = best.tri_faces
@@ -742,12 +753,10 @@ def _coarsest_grid(best: _Candidate, search: _Search, hausdorff: float | None) -
     """
     tolerance = search.tolerance
     assert tolerance is not None
-    max_hausdorff = max(hausdorff or 0.0, best.distance.rel_hausdorff)
+    cap = None if hausdorff is None else max(hausdorff, best.distance.rel_hausdorff)
 
     def within(distance: SurfaceDistance) -> bool:
-        return distance.rel_rms <= GRID_MARGIN * tolerance and (
-            hausdorff is None or distance.rel_hausdorff <= GRID_MARGIN * max_hausdorff
-        )
+        return _within_bounds(distance, tolerance, cap, GRID_MARGIN)
 
     if not within(best.distance):
         return best
