@@ -19,7 +19,9 @@ and as a mix with triangles (ours 1.25 times larger).
 VTK's Loop filter returns float32 points (also from float64 input, as here), so the float32
 path, which renders, is the like-for-like comparison; the float64 reference is shown beside it.
 
-All timings single-threaded (OPENBLAS_NUM_THREADS=1, as VTK's filter is), best of several runs.
+All timings single-threaded (OPENBLAS_NUM_THREADS=1, as VTK's filter is): the best of five
+rounds that run ours and VTK's in turn, each once untimed and then timed (this machine's speed
+drifts; interleaving keeps a slow spell from landing on one side of a ratio).
 Targets (issue 2): cold at least as fast as VTK's Loop; warm at least 20x faster than it.
 
 Run: .venv/bin/python bench/tessellate.py
@@ -80,13 +82,26 @@ def triangulated(mesh: lc.LatticeMesh) -> tuple[np.ndarray, np.ndarray]:
     return mesh.vertices, np.asarray(tris, dtype=np.int64)
 
 
-def best_of(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+def best_of(fns: dict, rounds: int) -> dict:
+    """Fastest time of each function over ``rounds`` rounds that call every one in turn.
+
+    Interleaved, so that a slow spell of this shared machine slows both sides of a ratio
+    rather than one of them (run-to-run swings of VTK's own time reach 1.5x). In each round a
+    function runs once untimed and then timed, so that it is measured in its steady state and
+    not in the wake of the previous one's allocations.
+    """
+    times = {name: math.inf for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            fn()
+            t = time.perf_counter()
+            fn()
+            times[name] = min(times[name], time.perf_counter() - t)
+    return times
+
+
+def trimesh_loop(v: np.ndarray, f: np.ndarray, k: int):
+    return trimesh.remesh.subdivide_loop(v, f, iterations=k)
 
 
 def cold(mesh: lc.LatticeMesh, n: int):
@@ -116,29 +131,28 @@ def main() -> int:
             tri = cold(mesh, n)
             triangles = len(tri.faces)
             k = max(1, round(math.log(triangles / len(f), 4)))
-            t_cold = best_of(lambda mesh=mesh, n=n: cold(mesh, n), 3)
             moved = [
                 mesh.vertices + rng.normal(scale=1e-3, size=mesh.vertices.shape) for _ in range(4)
             ]
-            t_warm = best_of(
-                lambda moved=moved, mesh=mesh, n=n: [
-                    lc.round_mesh(mesh.with_vertices(x)).tessellate(n) for x in moved
-                ],
-                5,
-            ) / len(moved)
-            t_warm32 = best_of(
-                lambda moved=moved, mesh=mesh, n=n: [
-                    lc.round_mesh(mesh.with_vertices(x)).tessellate(n, dtype=np.float32)
-                    for x in moved
-                ],
-                5,
-            ) / len(moved)
             vtk_out = poly.subdivide(k, "loop")
             vtk_dtypes.add(str(vtk_out.points.dtype))
-            t_vtk = best_of(lambda poly=poly, k=k: poly.subdivide(k, "loop"), 3)
-            t_tm = best_of(
-                lambda v=v, f=f, k=k: trimesh.remesh.subdivide_loop(v, f, iterations=k), 2
+            t = best_of(
+                {
+                    "cold": lambda mesh=mesh, n=n: cold(mesh, n),
+                    "warm": lambda moved=moved, mesh=mesh, n=n: [
+                        lc.round_mesh(mesh.with_vertices(x)).tessellate(n) for x in moved
+                    ],
+                    "warm32": lambda moved=moved, mesh=mesh, n=n: [
+                        lc.round_mesh(mesh.with_vertices(x)).tessellate(n, dtype=np.float32)
+                        for x in moved
+                    ],
+                    "vtk": lambda poly=poly, k=k: poly.subdivide(k, "loop"),
+                },
+                5,
             )
+            t_cold, t_vtk = t["cold"], t["vtk"]
+            t_warm, t_warm32 = t["warm"] / len(moved), t["warm32"] / len(moved)
+            t_tm = best_of({"trimesh": lambda v=v, f=f, k=k: trimesh_loop(v, f, k)}, 2)["trimesh"]
             rows.append(
                 (
                     name,

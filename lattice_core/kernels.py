@@ -68,11 +68,8 @@ def first_degenerate_face(offsets, indices, vertices) -> int:  # pragma: no cove
 
 
 @_jit
-def control_points(indptr, indices, data, source, vertices, out):  # pragma: no cover - compiled
-    """out (3, R) = (S[source] @ vertices).T for the CSR matrix S (D, V) given by its three
-    arrays: each distinct row once (sub-patches share about half their control points), then
-    copied into the slots that use it."""
-    distinct = np.empty((len(indptr) - 1, 3))
+def _csr_times(indptr, indices, data, vertices, out):  # pragma: no cover - compiled
+    """out (R, 3) = M @ vertices for the CSR matrix M (R, V) given by its three arrays."""
     for r in range(len(indptr) - 1):
         x = 0.0
         y = 0.0
@@ -83,14 +80,53 @@ def control_points(indptr, indices, data, source, vertices, out):  # pragma: no 
             x += w * vertices[j, 0]
             y += w * vertices[j, 1]
             z += w * vertices[j, 2]
-        distinct[r, 0] = x
-        distinct[r, 1] = y
-        distinct[r, 2] = z
-    for r in range(len(source)):
-        d = source[r]
-        out[0, r] = distinct[d, 0]
-        out[1, r] = distinct[d, 1]
-        out[2, r] = distinct[d, 2]
+        out[r, 0] = x
+        out[r, 1] = y
+        out[r, 2] = z
+
+
+@_jit
+def control_points(
+    m1_indptr, m1_indices, m1_data, indptr, indices, data, source, vertices, out
+):  # pragma: no cover - compiled
+    """out (3, P, 20): the control points of every sub-patch.
+
+    First the M1 points (the ``m1_*`` CSR, over the lattice vertices), then each distinct
+    control point once from them (the CSR over M1 points; sub-patches share about half their
+    control points), copied into the slots that use it. Two stages cost fewer multiply-adds
+    than the composed rows (spot: 44,584 against 61,686).
+    """
+    m1 = np.empty((len(m1_indptr) - 1, 3))
+    _csr_times(m1_indptr, m1_indices, m1_data, vertices, m1)
+    distinct = np.empty((len(indptr) - 1, 3))
+    _csr_times(indptr, indices, data, m1, distinct)
+    for p in range(out.shape[1]):
+        for s in range(20):
+            d = source[20 * p + s]
+            for c in range(3):
+                out[c, p, s] = distinct[d, c]
+
+
+@_jit
+def frame_limits(control, corner_slots, threshold, floor, usable, weak):  # pragma: no cover
+    """Per sub-patch bounds on |du x dv|^2 (P,) from the corner-net diagonals of control
+    (3, P, 20): a frame is usable above ``usable``, and weak at or below ``weak`` (both arrays
+    in the products' type).
+
+    For a square of side a both squared diagonals sum to 4 a^2, and (|du| + |dv|)^4 is about
+    their square, so the bounds are threshold and 1e-6 times it, with no per-sample lengths.
+    Patches whose diagonals are within ``floor`` of zero have no usable frame.
+    """
+    s0, s1, s2, s3 = corner_slots[0], corner_slots[1], corner_slots[2], corner_slots[3]
+    for p in range(control.shape[1]):
+        diagonals = 0.0
+        for c in range(3):
+            d02 = control[c, p, s0] - control[c, p, s2]
+            d13 = control[c, p, s1] - control[c, p, s3]
+            diagonals += d02 * d02 + d13 * d13
+        scale4 = diagonals * diagonals
+        usable[p] = threshold * scale4 if diagonals > floor * floor else np.inf
+        weak[p] = 1e-6 * scale4
 
 
 @_jit
@@ -103,45 +139,39 @@ def _cross(ux, uy, uz, vx, vy, vz):  # pragma: no cover - compiled
 
 
 @_jit
-def _unit_if(nx, ny, nz, length2, ok):  # pragma: no cover - compiled
-    """The normal made unit where ``ok``, else as it is (for the caller's fallbacks)."""
+def _unit_if(nx, ny, nz, length2, ok, one):  # pragma: no cover - compiled
+    """The normal made unit where ``ok``, else as it is (for the caller's fallbacks).
+
+    ``one`` has the products' type, so single precision stays single: mixing in float64 would
+    cost conversions whose false register dependencies serialise the samples (1.6x slower).
+    """
     if ok:
-        inverse = 1.0 / math.sqrt(length2)
+        inverse = one / np.sqrt(length2)
         return nx * inverse, ny * inverse, nz * inverse
     return nx, ny, nz
 
 
 @_jit
-def _frame(ux, uy, uz, vx, vy, vz, threshold, floor):  # pragma: no cover - compiled
-    """(normal x, y, z, usable, weak) of one sample's frame du, dv.
-
-    usable: |du x dv|^2 above ``threshold`` (|du| + |dv|)^4, nonzero, and |du| + |dv| above
-    ``floor``; the normal is then unit, otherwise left as du x dv for the caller's fallbacks.
-    weak: |du x dv|^2 <= 1e-6 (|du| + |dv|)^4, where the exact corner normal is preferred.
-    """
-    nx, ny, nz, length2 = _cross(ux, uy, uz, vx, vy, vz)
-    scale = math.sqrt(ux * ux + uy * uy + uz * uz) + math.sqrt(vx * vx + vy * vy + vz * vz)
-    scale4 = scale * scale * scale * scale
-    usable = length2 > threshold * scale4 and length2 > 0.0 and scale > floor
-    nx, ny, nz = _unit_if(nx, ny, nz, length2, usable)
-    return nx, ny, nz, usable, length2 <= 1e-6 * scale4
-
-
-@_jit
 def rim_frames(
-    grid, columns, order, threshold, floor, points, normals, usable, weak
+    grid, columns, order, home, usable_limit, weak_limit, points, normals, usable, weak, one
 ):  # pragma: no cover - compiled
     """Rim vertices from a sample-major product: grid (9, M) holds rows x, du_x, dv_x, y, ...,
-    dv_z; vertex i is column ``columns[i]``. Writes points, normals (n, 3), usable, weak (n,).
+    dv_z; vertex i is column ``columns[i]`` of sub-patch ``home[i]``, whose bounds are
+    ``usable_limit`` and ``weak_limit`` (:func:`frame_limits`); ``one`` is 1 in grid's type.
+    Writes points, normals (n, 3), usable and weak (n,); normals are unit where usable, du x dv
+    otherwise.
 
     Visits the vertices in ``order`` (by column), so the reads from the product, which is larger
     than the cache, run forward; the writes, into smaller arrays, jump instead.
     """
     for i in order:
         c = columns[i]
-        nx, ny, nz, ok, w = _frame(
-            grid[1, c], grid[4, c], grid[7, c], grid[2, c], grid[5, c], grid[8, c], threshold, floor
+        p = home[i]
+        nx, ny, nz, length2 = _cross(
+            grid[1, c], grid[4, c], grid[7, c], grid[2, c], grid[5, c], grid[8, c]
         )
+        ok = length2 > usable_limit[p]
+        nx, ny, nz = _unit_if(nx, ny, nz, length2, ok, one)
         points[i, 0] = grid[0, c]
         points[i, 1] = grid[3, c]
         points[i, 2] = grid[6, c]
@@ -149,38 +179,28 @@ def rim_frames(
         normals[i, 1] = ny
         normals[i, 2] = nz
         usable[i] = ok
-        weak[i] = w
+        weak[i] = length2 <= weak_limit[p]
 
 
 @_jit
-def inner_frames(
-    grid, control, corner_slots, threshold, floor, points, normals, usable
-):  # pragma: no cover - compiled
+def inner_frames(grid, usable_limit, points, normals, usable, one):  # pragma: no cover - compiled
     """Inner samples of b patches from a patch-major product.
 
     grid (3 b, 3 K): row c b + p, column t K + k is coordinate c of kind t (value, d/du, d/dv)
-    at inner sample k of patch p. control (3, b, 20) the patches' control points: the frame
-    test uses each patch's corner-net diagonals instead of per-sample lengths (for a square of
-    side a both squared diagonals sum to 4 a^2, and (|du| + |dv|)^4 is about their square).
-    Writes points, normals (b, K, 3) and usable (b, K).
+    at inner sample k of patch p; usable_limit (b,) the patches' bounds (:func:`frame_limits`);
+    ``one`` is 1 in grid's type. Writes points, normals (b, K, 3) and usable (b, K).
     """
-    b = control.shape[1]
+    b = len(usable_limit)
     K = grid.shape[1] // 3
-    s0, s1, s2, s3 = corner_slots[0], corner_slots[1], corner_slots[2], corner_slots[3]
     for p in range(b):
-        diagonals = 0.0
-        for c in range(3):
-            d02 = control[c, p, s0] - control[c, p, s2]
-            d13 = control[c, p, s1] - control[c, p, s3]
-            diagonals += d02 * d02 + d13 * d13
-        limit = threshold * diagonals * diagonals if diagonals > floor * floor else np.inf
+        limit = usable_limit[p]
         rx, ry, rz = p, b + p, 2 * b + p
         for k in range(K):
             ux, uy, uz = grid[rx, K + k], grid[ry, K + k], grid[rz, K + k]
             vx, vy, vz = grid[rx, 2 * K + k], grid[ry, 2 * K + k], grid[rz, 2 * K + k]
             nx, ny, nz, length2 = _cross(ux, uy, uz, vx, vy, vz)
             ok = length2 > limit
-            nx, ny, nz = _unit_if(nx, ny, nz, length2, ok)
+            nx, ny, nz = _unit_if(nx, ny, nz, length2, ok, one)
             points[p, k, 0] = grid[rx, k]
             points[p, k, 1] = grid[ry, k]
             points[p, k, 2] = grid[rz, k]

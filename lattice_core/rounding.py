@@ -33,9 +33,9 @@ class RoundingStencil:
     """Sparse linear maps from lattice vertex positions (V, 3) to everything the surface needs.
 
     Attributes:
-        control_rows: (D, V) CSR; the distinct control points (sub-patches share their corners
-            and edge points), see :func:`_patch_controls`.
-        control_source: (20 P,) the row of ``control_rows`` in each sub-patch slot:
+        control_over_m1: (D, nM1) CSR; the distinct control points (sub-patches share their
+            corners and edge points, see :func:`_patch_controls`) from the M1 vertices.
+        control_source: (20 P,) the row of the distinct control points in each sub-patch slot:
             ``control = control_rows[control_source]``.
         m1_point: (nM1, V) CSR; the M1 vertices (ghosts included) from the lattice vertices.
         centroid: (F1, V) CSR; M1 face centroids (exact limit points).
@@ -54,7 +54,7 @@ class RoundingStencil:
             -1 elsewhere.
     """
 
-    control_rows: sp.csr_matrix
+    control_over_m1: sp.csr_matrix
     control_source: np.ndarray
     m1_point: sp.csr_matrix
     centroid: sp.csr_matrix
@@ -73,6 +73,15 @@ class RoundingStencil:
     @property
     def n_patches(self) -> int:
         return len(self.patch_vertex)
+
+    @cached_property
+    def control_rows(self) -> sp.csr_matrix:
+        """(D, V) CSR; the distinct control points from the lattice vertices.
+
+        Warm tessellation uses the two factors instead (fewer multiply-adds); fitting and the
+        tessellation matrix use these composed rows.
+        """
+        return _without_round_off(self.control_over_m1 @ self.m1_point)
 
     @cached_property
     def control(self) -> sp.csr_matrix:
@@ -99,6 +108,19 @@ def _triplets(rows, cols, vals, shape) -> sp.csr_matrix:
     return sp.csr_matrix(
         (np.concatenate(vals)[order], np.concatenate(cols)[order], indptr), shape=shape
     )
+
+
+def _without_round_off(matrix: sp.spmatrix) -> sp.csr_matrix:
+    """``matrix`` as sorted CSR without the round-off entries of terms that cancel.
+
+    They are |c| < 1e-14 of coefficients summing to one, in a tenth of the slots; every warm
+    product would pay for them.
+    """
+    out = sp.csr_matrix(matrix)
+    out.data[np.abs(out.data) < 1e-14] = 0.0
+    out.eliminate_zeros()
+    out.sort_indices()
+    return out
 
 
 def ds_alpha(n: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -216,14 +238,12 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     patch_vertex = np.arange(n_points)  # every non-ghost M1 vertex
     c0 = _first_corner(m1, patch_vertex, n_real_faces)
     distinct_m1, control_source, patch_faces, patch_edges = _patch_controls(m1, c0)
-    # All per-face rows over lattice vertices in one product: [centroid; handle; nu; cos; sin].
+    # All per-face rows in one matrix: [centroid; handle; nu; cos; sin], over M1 and then over
+    # the lattice vertices.
     F1, H1 = m1.n_faces, m1.n_halfedges
-    over_lattice = (_face_data(m1) @ w1_full).tocsr()
-    control_rows = (distinct_m1 @ over_lattice).tocsr()
-    # Terms that cancel leave round-off entries (|c| < 1e-14 of coefficients summing to one) in
-    # a tenth of the slots; every warm product would pay for them.
-    control_rows.data[np.abs(control_rows.data) < 1e-14] = 0.0
-    control_rows.eliminate_zeros()
+    face_data = _face_data(m1)
+    over_lattice = (face_data @ w1_full).tocsr()
+    control_over_m1 = _without_round_off(distinct_m1 @ face_data)
     centroid = over_lattice[:F1]
 
     # Where lattice vertices land (2.6): V-face centroid, or the crease/boundary point.
@@ -235,10 +255,10 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     lattice_face[:H] = top.he_face
     lattice_face[beta_src] = top.he_face[cut_he]
     lattice_face[beta_dst] = top.he_face[cut_he]
-    for matrix in (control_rows, centroid, vertex_point):
+    for matrix in (centroid, vertex_point):
         matrix.sort_indices()
     return RoundingStencil(
-        control_rows=control_rows,
+        control_over_m1=control_over_m1,
         control_source=control_source.ravel(),
         m1_point=w1_full,
         centroid=centroid,

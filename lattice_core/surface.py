@@ -137,11 +137,18 @@ class LatticeSurface:
         if control is None:
             from lattice_core import kernels
 
-            S, source = self.stencil.control_rows, self.stencil.control_source
+            W, C = self.stencil.m1_point, self.stencil.control_over_m1
             control = cache[dtype] = np.empty((3, self.n_patches, 20), dtype=dtype)
-            vertices = np.ascontiguousarray(self.mesh.vertices)
             kernels.control_points(
-                S.indptr, S.indices, S.data, source, vertices, control.reshape(3, -1)
+                W.indptr,
+                W.indices,
+                W.data,
+                C.indptr,
+                C.indices,
+                C.data,
+                self.stencil.control_source,
+                np.ascontiguousarray(self.mesh.vertices),
+                control,
             )
         return control
 
@@ -191,6 +198,9 @@ class LatticeSurface:
         # Below this |du x dv|^2 against the frame's size^4, the normal is round-off: a
         # degenerate frame (single precision leaves directions up to ~1e-4 of it).
         threshold = 1e-16 if dtype == np.float64 else 1e-7
+        usable_limit, weak_limit = np.empty(P, dtype=dtype), np.empty(P, dtype=dtype)
+        one = dtype.type(1)
+        kernels.frame_limits(control, _CORNER_SLOTS, threshold, floor, usable_limit, weak_limit)
         points = np.empty((len(plan.weld), 3), dtype=dtype)
         normals = np.empty_like(points)
         usable = np.empty(len(plan.weld), dtype=bool)
@@ -204,12 +214,14 @@ class LatticeSurface:
             rim.reshape(9, -1),
             plan.rim_flat,
             plan.rim_order,
-            threshold,
-            floor,
+            plan.home_patch,
+            usable_limit,
+            weak_limit,
             points[:n_rim],
             normals[:n_rim],
             usable[:n_rim],
             weak,
+            one,
         )
         # Inner block: patch-major products land in output order, with no gather, in chunks
         # whose products stay in cache.
@@ -225,13 +237,11 @@ class LatticeSurface:
             g = np.matmul(patches.reshape(3 * b, 20), inner_basis, out=grid[: 3 * b])
             kernels.inner_frames(
                 g,
-                patches,
-                _CORNER_SLOTS,
-                threshold,
-                floor,
+                usable_limit[p0 : p0 + b],
                 inner_points[p0 : p0 + b],
                 inner_normals[p0 : p0 + b],
                 inner_usable[p0 : p0 + b],
+                one,
             )
 
         # At a sub-patch corner du x dv is parallel to the exact M1-face normal (design note

@@ -461,7 +461,8 @@ def test_stencil_rows_sum_to_one_and_surface_is_affine_invariant(name):
     mesh = ALL[name]()
     surface = lc.round_mesh(mesh)
     st = surface.stencil
-    for matrix in (st.vertex_point, st.m1_point, st.control, surface.tessellation_matrix(3)):
+    matrices = (st.vertex_point, st.m1_point, st.control_over_m1, st.control)
+    for matrix in (*matrices, surface.tessellation_matrix(3)):
         assert np.abs(np.asarray(matrix.sum(axis=1)).ravel() - 1).max() <= 1e-14 * 10
     rng = np.random.default_rng(RNG_SEED)
     M = rng.normal(size=(3, 3)) + 3 * np.eye(3)
@@ -563,11 +564,24 @@ def test_rounding_rejects_interior_vertex_with_two_faces():
         lc.round_mesh(_two_quads_sharing_two_edges())
 
 
-def test_single_precision_tessellation_matches_the_reference():
-    mesh = _sharp_rim_prism()
+def _corners_collapsed() -> lc.LatticeMesh:
+    """A cube whose weight-0 corners collapse V-faces to points: degenerate frames to settle."""
+    return shapes.cube().with_weights(vertex_weights=[0, 1, 1, 0, 1, 0.5, 1, 0])
+
+
+@pytest.mark.parametrize(
+    "make",
+    [_sharp_rim_prism, _corners_collapsed, shapes.open_box, shapes.torus_triangles],
+    ids=["sharp rim prism", "collapsed corners", "open box", "torus with triangles"],
+)
+def test_single_precision_tessellation_matches_the_reference(make):
+    # The float32 path has its own frame tests (per-patch bounds in single precision); it
+    # must settle the same degenerate, crease and boundary frames as the reference does.
+    mesh = make()
     surface = lc.round_mesh(mesh)
-    ref, fast = surface.tessellate(5), surface.tessellate(5, dtype=np.float32)
-    assert fast.vertices.dtype == np.float32 and fast.normals.dtype == np.float32
-    assert np.array_equal(ref.faces, fast.faces)
-    assert np.abs(ref.vertices - fast.vertices).max() <= 1e-6 * mesh.diagonal
-    assert _angle_deg(ref.split_normals, fast.split_normals.astype(float)).max() <= 0.05
+    for n in (1, 5):
+        ref, fast = surface.tessellate(n), surface.tessellate(n, dtype=np.float32)
+        assert fast.vertices.dtype == np.float32 and fast.normals.dtype == np.float32
+        assert np.array_equal(ref.faces, fast.faces)
+        assert np.abs(ref.vertices - fast.vertices).max() <= 1e-6 * mesh.diagonal
+        assert _angle_deg(ref.split_normals, fast.split_normals.astype(float)).max() <= 0.05
