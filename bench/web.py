@@ -44,8 +44,9 @@ def models() -> dict[str, lc.LatticeMesh]:
     return {"demo": demo_model(), "quad lattice 1000": shapes.torus(40, 25)}
 
 
-def python_warm(mesh: lc.LatticeMesh, n: int) -> float:
-    """Median ms of a warm re-tessellation in the Python core (stencil and plan cached)."""
+def python_warm(mesh: lc.LatticeMesh, n: int) -> tuple[float, float]:
+    """Median and fastest ms of a warm re-tessellation in the Python core (stencil and plan
+    cached)."""
     surface = lc.round_mesh(mesh)
     surface.tessellate(n)  # builds and caches the plan
     times = []
@@ -55,7 +56,7 @@ def python_warm(mesh: lc.LatticeMesh, n: int) -> float:
         t = time.perf_counter()
         surface.with_vertices(moved).tessellate(n)
         times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 async def browser_warm(page, base: str, names: list[str]) -> list[dict]:
@@ -124,17 +125,22 @@ async def main() -> int:
             finally:
                 await browser.close()
 
-    print("warm re-tessellation, median of", REPEAT, "passes (ms)")
-    header = f"{'model':<18} {'faces':>5} {'n':>3} {'triangles':>9} {'chromium':>9} {'python':>8}"
+    # This machine's speed drifts by up to 1.6x between runs of a fixed loop, so the fastest
+    # pass is printed beside the median: it is the better estimate of what the code costs.
+    print("warm re-tessellation over", REPEAT, "passes (ms): median and fastest")
+    header = (
+        f"{'model':<18} {'faces':>5} {'n':>3} {'triangles':>9} {'chromium':>9} {'(min)':>7} "
+        f"{'python':>8} {'(min)':>7}"
+    )
     print(header)
     print("-" * len(header))
     by_name = {v: k for k, v in names.items()}
     for row in rows:
         label = by_name[Path(row["model"]).stem]
-        py = python_warm(meshes[label], row["n"])
+        py, py_min = python_warm(meshes[label], row["n"])
         print(
             f"{label:<18} {row['faces']:>5} {row['n']:>3} {row['triangles']:>9} "
-            f"{row['warm_ms_median']:>9.2f} {py:>8.2f}"
+            f"{row['warm_ms_median']:>9.2f} {row['warm_ms_min']:>7.2f} {py:>8.2f} {py_min:>7.2f}"
         )
     print()
     print("cold path in chromium (ms): decode, stencil, plan per n")
@@ -160,9 +166,10 @@ async def main() -> int:
     )
     target = [r for r in rows if r["faces"] == 1000 and r["n"] == 8]
     if target:
-        ms = target[0]["warm_ms_median"]
+        ms, fastest = target[0]["warm_ms_median"], target[0]["warm_ms_min"]
         print(
-            f"target warm n=8, 1000 faces < 10 ms: {ms:.2f} ms ({'met' if ms < 10 else 'MISSED'})"
+            f"target warm n=8, 1000 faces < 10 ms: median {ms:.2f} ms, fastest {fastest:.2f} ms "
+            f"({'met' if ms < 10 else 'MISSED'} on the median)"
         )
     print(f"target our code < 30 KB: {'met' if sizes['own_bytes'] < 30 * 1024 else 'MISSED'}")
     return 0

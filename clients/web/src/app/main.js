@@ -827,16 +827,21 @@ class App {
       },
       /** renderer.info: GPU memory held and the last frame's draw calls. */
       rendererInfo: () => ({ ...app.viewer.renderer.info.memory, ...app.viewer.renderer.info.render }),
-      /** Time in ms to re-tessellate every shown node at n with the cached plan (warm). */
+      /**
+       * Time in ms to re-tessellate every shown node at n with the cached plan (warm): new
+       * lattice positions, then positions and normals into existing buffers, as a drag does.
+       */
       timeTessellation(/** @type {number} */ n, repeat = 5) {
         const times = [];
-        for (const view of app.viewer.nodes.values()) view.surface.plan(n);
+        const targets = [...app.viewer.nodes.values()].map((view) => {
+          const count = 3 * view.surface.plan(n).nSplit;
+          return { surface: view.surface, positions: new Float32Array(count), normals: new Float32Array(count) };
+        });
         for (let k = 0; k < repeat; k++) {
           const t0 = performance.now();
-          for (const view of app.viewer.nodes.values()) {
-            const plan = view.surface.plan(n);
-            view.surface.setVertices(view.surface.vertices);
-            view.surface.evaluateInto(n, new Float32Array(3 * plan.nSplit), new Float32Array(3 * plan.nSplit));
+          for (const { surface, positions, normals } of targets) {
+            surface.setVertices(surface.vertices);
+            surface.evaluateInto(n, positions, normals);
           }
           times.push(performance.now() - t0);
         }

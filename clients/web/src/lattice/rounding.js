@@ -19,11 +19,13 @@ import { LatticeMeshError, buildTopology } from "./topology.js";
  * @typedef {import("./mesh.js").LatticeMesh} LatticeMesh
  *
  * @typedef {object} RoundingStencil
- * @property {Csr} control      (20 P, V) Gregory control points, slot order of gregory.js
  * @property {Csr} m1Point      (nM1, V) M1 vertices, ghosts included
+ * @property {Csr} control      (20 P, nM1) Gregory control points from the M1 vertices, slot
+ *                              order of gregory.js (two products cost fewer multiply-adds than
+ *                              the rows composed over the lattice vertices)
  * @property {Csr} centroid     (F1, V) M1 face centroids (exact limit points)
- * @property {Csr} fourierCos   (F1, V) Fourier tangent T1 of each M1 face
- * @property {Csr} fourierSin   (F1, V) Fourier tangent T2 (T1 x T2 = limit normal)
+ * @property {Csr} fourierCos   (F1, nM1) Fourier tangent T1 of each M1 face, from the M1 vertices
+ * @property {Csr} fourierSin   (F1, nM1) Fourier tangent T2 (T1 x T2 = limit normal)
  * @property {Csr} vertexPoint  (V, V) where each lattice vertex lands on the surface
  * @property {number} nPatches  P
  * @property {Int32Array} patchFaces  (4P) M1 faces at corners (0,0), (1,0), (1,1), (0,1)
@@ -190,12 +192,8 @@ export function buildStencil(mesh) {
   const patchVertexCount = nPoints; // every non-ghost M1 vertex has a sub-patch
   const c0 = firstCorner(m1, patchVertexCount);
   const patches = patchControls(m1, c0);
-  const basisRows = vstack(vstack(data.centroid, data.handle), data.nu);
-  const basisW1 = multiply(basisRows, w1Full);
-  const control = multiply(patches.control, basisW1);
-  const centroidRows = new Int32Array(m1.nFaces);
-  for (let f = 0; f < m1.nFaces; f++) centroidRows[f] = f;
-  const centroid = selectRows(basisW1, centroidRows);
+  const control = multiply(patches.control, vstack(vstack(data.centroid, data.handle), data.nu));
+  const centroid = multiply(data.centroid, w1Full);
 
   // Where lattice vertices land (2.6): V-face centroid, or the crease/boundary point: the
   // ghost centroid across the closing edge of its first open V-face.
@@ -215,8 +213,8 @@ export function buildStencil(mesh) {
     control,
     m1Point: w1Full,
     centroid,
-    fourierCos: multiply(data.cos, w1Full),
-    fourierSin: multiply(data.sin, w1Full),
+    fourierCos: data.cos,
+    fourierSin: data.sin,
     vertexPoint,
     nPatches: patchVertexCount,
     patchFaces: patches.faces,

@@ -276,6 +276,7 @@ export class LatticeSurface {
     this.stencil = stencil;
     /** @type {Map<number, TessellationPlan>} */
     this.plans = new Map();
+    this.m1 = new Float64Array(3 * stencil.m1Point.nRows);
     this.control = new Float64Array(3 * stencil.control.nRows);
     this.tangent1 = new Float64Array(3 * stencil.fourierCos.nRows);
     this.tangent2 = new Float64Array(3 * stencil.fourierSin.nRows);
@@ -292,8 +293,8 @@ export class LatticeSurface {
   }
 
   /**
-   * New lattice positions (3V), same topology and weights: one sparse product each for the
-   * control points and the corner tangents.
+   * New lattice positions (3V), same topology and weights: one sparse product for the M1
+   * vertices, and from them one each for the control points and the corner tangents.
    * @param {ArrayLike<number>} vertices
    */
   setVertices(vertices) {
@@ -305,9 +306,10 @@ export class LatticeSurface {
     this.#seedCache = null;
     this.scale = diagonal(X);
     this.normalFloor = NORMAL_FLOOR * this.scale;
-    multiplyPoints(this.stencil.control, X, this.control);
-    multiplyPoints(this.stencil.fourierCos, X, this.tangent1);
-    multiplyPoints(this.stencil.fourierSin, X, this.tangent2);
+    multiplyPoints(this.stencil.m1Point, X, this.m1);
+    multiplyPoints(this.stencil.control, this.m1, this.control);
+    multiplyPoints(this.stencil.fourierCos, this.m1, this.tangent1);
+    multiplyPoints(this.stencil.fourierSin, this.m1, this.tangent2);
   }
 
   /**
