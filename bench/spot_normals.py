@@ -11,6 +11,11 @@ normal n. That patch is free of the G1 conditions its neighbours impose, so it i
 good as any face-point rule could be. If it still misses 5 degrees, the shared curves (their
 mode-1 corner handles) are what limits the normals, and meeting the bound means changing them.
 
+Last, the other way out, refining before rounding: the construction on the lattice after one
+plain Doo-Sabin step, against the same limit samples. Spot's weights are all 1, so that step is
+the construction's own first one and the limit surface stays the same, with four times the
+sub-patches.
+
 Needs ../shared/data (or LATTICE_SHARED_DATA). Run: .venv/bin/python bench/spot_normals.py
 """
 
@@ -118,6 +123,16 @@ def main() -> int:
     print(
         "\nper cell: the fitted patch's max normal deviation and max distance on the samples "
         f"that project onto it; the bound is {BOUND_DEG:g} deg and 2e-3 of the diagonal"
+    )
+    refined = lc.LatticeMesh(*doo_sabin.subdivide(mesh.vertices, [list(f) for f in mesh.faces]))
+    finer = lc.round_mesh(refined)
+    projection = finer.project(points)
+    angle = angle_deg(projection.normals, normals)
+    print(
+        f"\none plain Doo-Sabin step, then the construction ({finer.n_patches} sub-patches): max "
+        f"normal deviation {angle.max():.2f} deg, max distance "
+        f"{projection.distance.max() / mesh.diagonal:.2e} of the diagonal; "
+        f"{(angle > BOUND_DEG).sum()} samples exceed {BOUND_DEG:g} deg"
     )
     return 0
 
