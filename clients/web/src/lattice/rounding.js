@@ -392,70 +392,85 @@ function patchControls(m1, c0) {
   const out = new CooBuilder(20 * P, F + 2 * Hm, 64 * P);
   const faces = new Int32Array(4 * P);
   const edges = new Int32Array(4 * P);
-  const Hc = (/** @type {number} */ h) => F + h;
   const Nc = (/** @type {number} */ h) => F + Hm + h;
-  /** @typedef {[number, number][]} Terms */
+  // The 12 boundary points: their face (centroid) column, and for edge points the handle
+  // column (coefficient 2/3), -1 at corners. Filled per patch; no allocation in the loop.
+  const faceCol = new Int32Array(12);
+  const handleCol = new Int32Array(12);
+  const c = new Int32Array(4);
+  const cosk = new Float64Array(4);
+  // f = e_X (1 - c_Y/3 - 2 c_X/3) + X c_Y/3 + e_Y 2 c_X/3 + (nu_self - nu_other)/2
+  const pushPoint = (/** @type {number} */ row, /** @type {number} */ point, /** @type {number} */ scale) => {
+    out.push(row, faceCol[point], scale);
+    if (handleCol[point] >= 0) out.push(row, handleCol[point], (2 / 3) * scale);
+  };
   for (let p = 0; p < P; p++) {
-    const c = [c0[p], 0, 0, 0];
+    c[0] = c0[p];
     for (let k = 1; k < 4; k++) c[k] = c[k - 1] >= 0 ? tw[prv[c[k - 1]]] : -1;
-    if (c.some((x) => x < 0) || tw[prv[c[3]]] !== c[0]) {
+    if (c[0] < 0 || c[1] < 0 || c[2] < 0 || c[3] < 0 || tw[prv[c[3]]] !== c[0]) {
       throw new Error("M1 vertex without four faces: ghost ring is broken");
     }
-    const face = c.map((x) => m1.heFace[x]);
-    const cosk = face.map((f) => Math.cos((2 * Math.PI) / m1.faceSizes[f]));
-    const base = 20 * p;
-    /** @type {Record<string, Terms>} */
-    const b = {
-      "0,0": [[face[0], 1.0]],
-      "3,0": [[face[1], 1.0]],
-      "3,3": [[face[2], 1.0]],
-      "0,3": [[face[3], 1.0]],
-      "1,0": [[face[0], 1.0], [Hc(prv[c[0]]), 2 / 3]],
-      "2,0": [[face[1], 1.0], [Hc(c[1]), 2 / 3]],
-      "3,1": [[face[1], 1.0], [Hc(prv[c[1]]), 2 / 3]],
-      "3,2": [[face[2], 1.0], [Hc(c[2]), 2 / 3]],
-      "1,3": [[face[3], 1.0], [Hc(c[3]), 2 / 3]],
-      "2,3": [[face[2], 1.0], [Hc(prv[c[2]]), 2 / 3]],
-      "0,1": [[face[0], 1.0], [Hc(c[0]), 2 / 3]],
-      "0,2": [[face[3], 1.0], [Hc(prv[c[3]]), 2 / 3]],
-    };
-    for (const [key, terms] of Object.entries(b)) {
-      const [i, j] = key.split(",").map(Number);
-      for (const [col, coef] of terms) out.push(base + slot(i, j), col, coef);
-    }
-    // f = e_X (1 - c_Y/3 - 2 c_X/3) + X c_Y/3 + e_Y 2 c_X/3 + (nu_self - nu_other)/2
-    const facePoint = (
-      /** @type {number} */ target,
-      /** @type {string} */ X,
-      /** @type {string} */ eX,
-      /** @type {string} */ eY,
-      /** @type {number} */ kx,
-      /** @type {number} */ ky,
-      /** @type {number} */ nuSelf,
-      /** @type {number} */ nuOther,
-    ) => {
-      const row = base + target;
-      for (const [col, coef] of b[eX]) {
-        out.push(row, col, coef * (1 - cosk[ky] / 3 - (2 * cosk[kx]) / 3));
-      }
-      for (const [col, coef] of b[X]) out.push(row, col, (coef * cosk[ky]) / 3);
-      for (const [col, coef] of b[eY]) out.push(row, col, (coef * 2 * cosk[kx]) / 3);
-      out.push(row, Nc(nuSelf), 0.5);
-      out.push(row, Nc(nuOther), -0.5);
-    };
-    facePoint(slot(1, 1), "0,0", "1,0", "2,0", 0, 1, c[0], prv[c[0]]); // f00_v
-    facePoint(16, "0,0", "0,1", "0,2", 0, 3, c[0], nxt[c[0]]); // f00_u
-    facePoint(slot(2, 1), "3,0", "2,0", "1,0", 1, 0, c[1], nxt[c[1]]); // f30_v
-    facePoint(17, "3,0", "3,1", "3,2", 1, 2, c[1], prv[c[1]]); // f30_u
-    facePoint(18, "3,3", "3,2", "3,1", 2, 1, c[2], nxt[c[2]]); // f33_u
-    facePoint(slot(2, 2), "3,3", "2,3", "1,3", 2, 3, c[2], prv[c[2]]); // f33_v
-    facePoint(slot(1, 2), "0,3", "1,3", "2,3", 3, 2, c[3], nxt[c[3]]); // f03_v
-    facePoint(19, "0,3", "0,2", "0,1", 3, 0, c[3], prv[c[3]]); // f03_u
     for (let k = 0; k < 4; k++) {
-      faces[4 * p + k] = face[k];
+      const face = m1.heFace[c[k]];
+      faces[4 * p + k] = face;
+      cosk[k] = Math.cos((2 * Math.PI) / m1.faceSizes[face]);
+      faceCol[k] = face; // corners b00, b30, b33, b03
+      handleCol[k] = -1;
       // Sides v=0, u=1, v=1, u=0 lie over the M1 edges (y, p_0), (y, p_1), (y, p_2), (y, p_3).
       edges[4 * p + k] = m1.heEdge[prv[c[k]]];
+    }
+    // Edge points b10, b20, b31, b32, b13, b23, b01, b02: a corner's face and a handle.
+    for (let k = 0; k < 8; k++) {
+      faceCol[4 + k] = faceCol[EDGE_POINT_CORNER[k]];
+      handleCol[4 + k] = F + nuHalfedge(EDGE_POINT_HANDLE[k], c, nxt, prv);
+    }
+    const base = 20 * p;
+    for (let point = 0; point < 12; point++) pushPoint(base + BOUNDARY_SLOTS[point], point, 1);
+    for (const [target, X, eX, eY, kx, ky, self, other] of FACE_POINTS) {
+      const row = base + target;
+      pushPoint(row, eX, 1 - cosk[ky] / 3 - (2 * cosk[kx]) / 3);
+      pushPoint(row, X, cosk[ky] / 3);
+      pushPoint(row, eY, (2 * cosk[kx]) / 3);
+      out.push(row, Nc(nuHalfedge(self, c, nxt, prv)), 0.5);
+      out.push(row, Nc(nuHalfedge(other, c, nxt, prv)), -0.5);
     }
   }
   return { control: out.toCsr(), faces, edges };
 }
+
+// Boundary points in push order: corners b00, b30, b33, b03, then the edge points b10, b20,
+// b31, b32, b13, b23, b01, b02 (the order of the core's dictionary).
+const BOUNDARY_SLOTS = [
+  slot(0, 0), slot(3, 0), slot(3, 3), slot(0, 3),
+  slot(1, 0), slot(2, 0), slot(3, 1), slot(3, 2), slot(1, 3), slot(2, 3), slot(0, 1), slot(0, 2),
+]; // prettier-ignore
+const [B00, B30, B33, B03, B10, B20, B31, B32, B13, B23, B01, B02] = BOUNDARY_SLOTS.keys();
+// The corner (0..3) whose face each edge point takes, and its handle half-edge (nuHalfedge
+// code): b10 (p_0, prev c_0), b20 (p_1, c_1), b31 (p_1, prev c_1), b32 (p_2, c_2),
+// b13 (p_3, c_3), b23 (p_2, prev c_2), b01 (p_0, c_0), b02 (p_3, prev c_3).
+const EDGE_POINT_CORNER = [0, 1, 1, 2, 3, 2, 0, 3];
+const EDGE_POINT_HANDLE = [2, 4, 6, 8, 12, 10, 0, 14];
+
+/**
+ * A half-edge named by code: corner k's half-edge c_k itself (code 4 k), its next (4 k + 1)
+ * or its previous (4 k + 2).
+ * @param {number} code @param {Int32Array} c @param {Int32Array} nxt @param {Int32Array} prv
+ */
+function nuHalfedge(code, c, nxt, prv) {
+  const h = c[code >> 2];
+  const which = code & 3;
+  return which === 0 ? h : which === 1 ? nxt[h] : prv[h];
+}
+
+// Face points: (slot, corner X, edge point e_X, edge point e_Y, k_X, k_Y, nu_self, nu_other),
+// the nu half-edges as nuHalfedge codes.
+const FACE_POINTS = [
+  [slot(1, 1), B00, B10, B20, 0, 1, 0, 2], // f00_v
+  [16, B00, B01, B02, 0, 3, 0, 1], // f00_u
+  [slot(2, 1), B30, B20, B10, 1, 0, 4, 5], // f30_v
+  [17, B30, B31, B32, 1, 2, 4, 6], // f30_u
+  [18, B33, B32, B31, 2, 1, 8, 9], // f33_u
+  [slot(2, 2), B33, B23, B13, 2, 3, 8, 10], // f33_v
+  [slot(1, 2), B03, B13, B23, 3, 2, 12, 13], // f03_v
+  [19, B03, B02, B01, 3, 0, 12, 14], // f03_u
+];

@@ -220,20 +220,21 @@ function gridIds(stencil, n, faceKey, edgeKey) {
     throw new RangeError(`tessellation number n=${n} is too large for ${P} sub-patches`);
   }
   const corners = [0, n, S - 1, S - 1 - n];
-  // (start corner, end corner, first sample, sample stride) of the sides v=0, u=1, v=1, u=0
-  const sides = [
-    [0, 1, 0, 1],
-    [1, 2, n, n1],
-    [3, 2, n * n1, 1],
-    [0, 3, 0, n1],
-  ];
+  // (start corner, end corner, first sample, sample stride) of the sides v=0, u=1, v=1, u=0,
+  // flat: indexed rather than destructured, since this runs once per patch before the JIT
+  // has optimised it.
+  const sides = [0, 1, 0, 1, 1, 2, n, n1, 3, 2, n * n1, 1, 0, 3, 0, n1];
+  const f = new Int32Array(4);
   for (let p = 0; p < P; p++) {
     const row = p * S;
-    const f = [0, 1, 2, 3].map((k) => faceKey[stencil.patchFaces[4 * p + k]]);
-    for (let k = 0; k < 4; k++) ids[row + corners[k]] = f[k];
+    for (let k = 0; k < 4; k++) {
+      f[k] = faceKey[stencil.patchFaces[4 * p + k]];
+      ids[row + corners[k]] = f[k];
+    }
     for (let side = 0; side < 4; side++) {
-      const [a, b, s0, stride] = sides[side];
-      const forward = f[a] < f[b];
+      const s0 = sides[4 * side + 2];
+      const stride = sides[4 * side + 3];
+      const forward = f[sides[4 * side]] < f[sides[4 * side + 1]];
       const base = curveBase + edgeKey[stencil.patchEdges[4 * p + side]] * (n - 1) - 1;
       for (let t = 1; t < n; t++) ids[row + s0 + t * stride] = base + (forward ? t : n - t);
     }
