@@ -4,11 +4,12 @@ tessellation's control points and frames.
 Imported on first use (``from lattice_core import kernels`` inside the functions that need it),
 so that importing lattice_core does not import numba (about 0.8 s).
 
-Warm tessellation (new positions, same plan) is a sparse product, two dense products and then
-elementwise work per sample: a gather, a cross product, a norm, a degeneracy test, a division
-and the writes into interleaved (N, 3) rows. numpy makes one pass over memory for each of
-those, about twenty in all; at n = 4 they cost more than the products. Here each is one pass.
-The dense products stay with BLAS, which is much faster at them than a loop.
+Warm tessellation (new positions, same plan) is two sparse products (the M1 points, then the
+control points), two dense products and then elementwise work per sample: a gather, a cross
+product, a norm, a degeneracy test, a division and the writes into interleaved (N, 3) rows.
+numpy makes one pass over memory for each of those, about twenty in all; at n = 4 they cost
+more than the products. Here each is one pass. The dense products stay with BLAS, which is
+much faster at them than a loop.
 
 Control points accumulate in float64 whatever the output type (rounded once when stored);
 frames are computed in the precision of the products. Compiled on first use and cached on disk

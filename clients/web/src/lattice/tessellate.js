@@ -2,9 +2,9 @@
 // and the evaluation half of lattice_core/surface.py.
 //
 // A plan depends only on the stencil (topology and weights) and the tessellation number n, so it
-// is built once and reused for every frame: new positions -> control points (one sparse product)
-// -> grid evaluation at each plan vertex's home sample. Vertices are keyed as in design note
-// 2.8, numbered like the Python core (sorted keys), so indices match it exactly.
+// is built once and reused for every frame: new positions -> M1 points -> control points (two
+// sparse products) -> grid evaluation at each plan vertex's home sample. Vertices are keyed as
+// in design note 2.8, numbered like the Python core (sorted keys), so indices match it exactly.
 
 import { basisAt, gridBasis } from "./gregory.js";
 import { buildStencil } from "./rounding.js";
@@ -277,7 +277,8 @@ export class LatticeSurface {
     this.stencil = stencil;
     /** @type {Map<number, TessellationPlan>} */
     this.plans = new Map();
-    this.m1 = new Float64Array(3 * stencil.m1Point.nRows);
+    /** M1 vertex positions (3 nM1), the first of the warm path's two products. */
+    this.m1Points = new Float64Array(3 * stencil.m1Point.nRows);
     this.control = new Float64Array(3 * stencil.control.nRows);
     this.tangent1 = new Float64Array(3 * stencil.fourierCos.nRows);
     this.tangent2 = new Float64Array(3 * stencil.fourierSin.nRows);
@@ -307,10 +308,10 @@ export class LatticeSurface {
     this.#seedCache = null;
     this.scale = diagonal(X);
     this.normalFloor = NORMAL_FLOOR * this.scale;
-    multiplyPoints(this.stencil.m1Point, X, this.m1);
-    multiplyPoints(this.stencil.control, this.m1, this.control);
-    multiplyPoints(this.stencil.fourierCos, this.m1, this.tangent1);
-    multiplyPoints(this.stencil.fourierSin, this.m1, this.tangent2);
+    multiplyPoints(this.stencil.m1Point, X, this.m1Points);
+    multiplyPoints(this.stencil.control, this.m1Points, this.control);
+    multiplyPoints(this.stencil.fourierCos, this.m1Points, this.tangent1);
+    multiplyPoints(this.stencil.fourierSin, this.m1Points, this.tangent2);
   }
 
   /**
