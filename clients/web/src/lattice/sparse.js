@@ -102,10 +102,10 @@ function compress(nRows, nCols, indptr, cols, vals) {
       }
       acc[c] += vals[k];
     }
-    const sorted = rowCols.subarray(0, m).sort();
+    sortPrefix(rowCols, m);
     for (let k = 0; k < m; k++) {
-      outCols[nnz] = sorted[k];
-      outVals[nnz++] = acc[sorted[k]];
+      outCols[nnz] = rowCols[k];
+      outVals[nnz++] = acc[rowCols[k]];
     }
     outPtr[r + 1] = nnz;
   }
@@ -116,6 +116,28 @@ function compress(nRows, nCols, indptr, cols, vals) {
     indices: outCols.slice(0, nnz),
     data: outVals.slice(0, nnz),
   };
+}
+
+/**
+ * Sort a[0..m) in place. Stencil rows hold a few dozen columns at most, where insertion sort
+ * beats a subarray's sort (an object and a runtime call per row); longer rows take that.
+ * @param {Int32Array} a
+ * @param {number} m
+ */
+function sortPrefix(a, m) {
+  if (m > 32) {
+    a.subarray(0, m).sort();
+    return;
+  }
+  for (let i = 1; i < m; i++) {
+    const x = a[i];
+    let j = i - 1;
+    while (j >= 0 && a[j] > x) {
+      a[j + 1] = a[j];
+      j--;
+    }
+    a[j + 1] = x;
+  }
 }
 
 /** @param {Int32Array} a */
@@ -169,10 +191,10 @@ export function multiply(A, B) {
       outCols = c2;
       outVals = v2;
     }
-    const sorted = rowCols.subarray(0, m).sort();
+    sortPrefix(rowCols, m);
     for (let k = 0; k < m; k++) {
-      outCols[nnz] = sorted[k];
-      outVals[nnz++] = acc[sorted[k]];
+      outCols[nnz] = rowCols[k];
+      outVals[nnz++] = acc[rowCols[k]];
     }
     outPtr[r + 1] = nnz;
   }
