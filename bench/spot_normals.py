@@ -12,9 +12,10 @@ good as any face-point rule could be. If it still misses 5 degrees, the shared c
 mode-1 corner handles) are what limits the normals, and meeting the bound means changing them.
 
 Last, the other way out, refining before rounding: the construction on the lattice after one
-plain Doo-Sabin step, against the same limit samples. Spot's weights are all 1, so that step is
-the construction's own first one and the limit surface stays the same, with four times the
-sub-patches.
+and after two plain Doo-Sabin steps, against the same limit samples. Spot's weights are all 1,
+so such a step is the construction's own first one and the limit surface stays the same, with
+four (sixteen) times the sub-patches. After two steps the reference is only two levels beyond
+the construction's own M1, so that comparison is the less strict one.
 
 Needs ../shared/data (or LATTICE_SHARED_DATA). Run: .venv/bin/python bench/spot_normals.py
 """
@@ -124,16 +125,19 @@ def main() -> int:
         "\nper cell: the fitted patch's max normal deviation and max distance on the samples "
         f"that project onto it; the bound is {BOUND_DEG:g} deg and 2e-3 of the diagonal"
     )
-    refined = lc.LatticeMesh(*doo_sabin.subdivide(mesh.vertices, [list(f) for f in mesh.faces]))
-    finer = lc.round_mesh(refined)
-    projection = finer.project(points)
-    angle = angle_deg(projection.normals, normals)
-    print(
-        f"\none plain Doo-Sabin step, then the construction ({finer.n_patches} sub-patches): max "
-        f"normal deviation {angle.max():.2f} deg, max distance "
-        f"{projection.distance.max() / mesh.diagonal:.2e} of the diagonal; "
-        f"{(angle > BOUND_DEG).sum()} samples exceed {BOUND_DEG:g} deg"
-    )
+    print()
+    vertices, faces = mesh.vertices, [list(f) for f in mesh.faces]
+    for steps in (1, 2):
+        vertices, faces = doo_sabin.subdivide(vertices, faces)
+        finer = lc.round_mesh(lc.LatticeMesh(vertices, faces))
+        projection = finer.project(points)
+        angle = angle_deg(projection.normals, normals)
+        print(
+            f"{steps} plain Doo-Sabin step(s), then the construction "
+            f"({finer.n_patches} sub-patches): max normal deviation {angle.max():.2f} deg, max "
+            f"distance {projection.distance.max() / mesh.diagonal:.2e} of the diagonal; "
+            f"{(angle > BOUND_DEG).sum()} samples exceed {BOUND_DEG:g} deg"
+        )
     return 0
 
 
