@@ -179,7 +179,8 @@ class LatticeSurface:
         """Watertight triangle mesh at tessellation number n >= 1 (2 n^2 triangles per patch).
 
         ``dtype=np.float32`` computes and returns single precision (1.4-2x faster, ~1e-7
-        relative error): enough for rendering; float64 (default) is the reference.
+        relative error): enough for rendering, for coordinates within about 1e-9..1e9 (it holds
+        |du x dv|^2, lengths to the fourth power); float64 (default) is the reference.
 
         Positions and du, dv come from dense products of the plan's Gregory bases with the
         control points: the inner samples patch-major, straight into the output, and the rim

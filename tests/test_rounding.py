@@ -585,3 +585,16 @@ def test_single_precision_tessellation_matches_the_reference(make):
         assert np.array_equal(ref.faces, fast.faces)
         assert np.abs(ref.vertices - fast.vertices).max() <= 1e-6 * mesh.diagonal
         assert _angle_deg(ref.split_normals, fast.split_normals.astype(float)).max() <= 0.05
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e9])
+def test_single_precision_frames_hold_at_extreme_scales(scale):
+    # Single precision holds |du x dv|^2 and the frame bounds, lengths to the fourth power:
+    # within 1e-9..1e9 of unit coordinates they neither underflow nor overflow (1e12 does).
+    mesh = _corners_collapsed()
+    mesh = mesh.with_vertices(mesh.vertices * scale)
+    surface = lc.round_mesh(mesh)
+    ref, fast = surface.tessellate(4), surface.tessellate(4, dtype=np.float32)
+    assert np.isfinite(fast.normals).all()
+    assert np.abs(ref.vertices - fast.vertices).max() <= 1e-6 * mesh.diagonal
+    assert _angle_deg(ref.split_normals, fast.split_normals.astype(float)).max() <= 0.05
