@@ -3,9 +3,9 @@
 Prints three tables:
 
 1. warm re-tessellation (new lattice positions -> control points -> positions and normals of
-   every render vertex) of the demo model and of a 1,000-face quad lattice at n = 4, 8, 16, in
-   Chromium (clients/web/test/bench.html) and in the Python core (LatticeSurface.with_vertices
-   + tessellate with the cached plan); median of 15 passes;
+   every render vertex) of the demo model and of 1,000-face quad and triangle lattices at
+   n = 4, 8, 16, in Chromium (clients/web/test/bench.html) and in the Python core
+   (LatticeSurface.with_vertices + tessellate with the cached plan); median of 15 passes;
 2. page open to first frame of the conference view on a live server (demo session), median of
    3 page loads;
 3. the size of our own minified JavaScript (clients/web/dist/build.json; three.js excluded).
@@ -41,7 +41,17 @@ REPEAT = 15
 
 
 def models() -> dict[str, lc.LatticeMesh]:
-    return {"demo": demo_model(), "quad lattice 1000": shapes.torus(40, 25)}
+    quads = shapes.torus(25, 20)
+    # Converted anatomy is mostly triangles: every sub-patch is a full Gregory patch there.
+    triangles = lc.LatticeMesh(
+        quads.vertices,
+        [t for f in quads.faces for t in ([f[0], f[1], f[2]], [f[0], f[2], f[3]])],
+    )
+    return {
+        "demo": demo_model(),
+        "quad lattice 1000": shapes.torus(40, 25),
+        "tri lattice 1000": triangles,
+    }
 
 
 def python_warm(mesh: lc.LatticeMesh, n: int) -> tuple[float, float]:
@@ -164,13 +174,13 @@ async def main() -> int:
         f"{sizes['vendor_bytes'] / 1024:.1f} KB; bundle gzip -9 "
         f"{len(gzip.compress(bundle, 9)) / 1024:.1f} KB); three.js itself is served apart"
     )
-    target = [r for r in rows if r["faces"] == 1000 and r["n"] == 8]
-    if target:
-        ms, fastest = target[0]["warm_ms_median"], target[0]["warm_ms_min"]
-        print(
-            f"target warm n=8, 1000 faces < 10 ms: median {ms:.2f} ms, fastest {fastest:.2f} ms "
-            f"({'met' if ms < 10 else 'MISSED'} on the median)"
-        )
+    for row in rows:
+        if row["faces"] == 1000 and row["n"] == 8:
+            ms, fastest = row["warm_ms_median"], row["warm_ms_min"]
+            print(
+                f"target warm n=8, {by_name[Path(row['model']).stem]} < 10 ms: median {ms:.2f} ms,"
+                f" fastest {fastest:.2f} ms ({'met' if ms < 10 else 'MISSED'} on the median)"
+            )
     print(f"target our code < 30 KB: {'met' if sizes['own_bytes'] < 30 * 1024 else 'MISSED'}")
     return 0
 

@@ -135,11 +135,48 @@ test("sparse products, row selection and stacking", () => {
 test("every stencil row sums to one (affine invariance)", () => {
   for (const mesh of [cube(), grid(), cube({ vertexWeights: [1, 0.5, 0, 1, 0.25, 1, 0.75, 1] })]) {
     const st = buildStencil(mesh);
+    const copied = new Set();
+    for (let k = 0; k < st.controlCopies.length; k += 2) copied.add(st.controlCopies[k]);
     for (const M of [st.control, st.centroid, st.vertexPoint, st.m1Point]) {
       for (let r = 0; r < M.nRows; r++) {
         let sum = 0;
         for (let k = M.indptr[r]; k < M.indptr[r + 1]; k++) sum += M.data[k];
-        assert.ok(Math.abs(sum - 1) < 1e-12, `row ${r} sums to ${sum}`);
+        const want = M === st.control && copied.has(r) ? 0 : 1; // copied rows are empty
+        assert.ok(Math.abs(sum - want) < 1e-12, `row ${r} sums to ${sum}`);
+      }
+    }
+  }
+});
+
+test("shared control rows: copies come from computed rows; quad regions are regular", () => {
+  const st = buildStencil(grid(7, 6));
+  const copied = new Set();
+  for (let k = 0; k < st.controlCopies.length; k += 2) copied.add(st.controlCopies[k]);
+  for (let k = 1; k < st.controlCopies.length; k += 2) {
+    const source = st.controlCopies[k];
+    assert.ok(!copied.has(source), `row ${source} is a copy and a source`);
+    assert.ok(st.control.indptr[source + 1] > st.control.indptr[source], `source ${source} is empty`);
+  }
+  // Away from the grid's rim every M1 vertex is surrounded by quads; on a cube none is.
+  const nRegular = st.regular.reduce((a, b) => a + b, 0);
+  assert.ok(nRegular > 0 && nRegular < st.nPatches, `${nRegular} of ${st.nPatches} regular`);
+  assert.equal(buildStencil(cube()).regular.reduce((a, b) => a + b, 0), 0);
+  // The grid kernel (forward differences plus corner terms) against the 20-point Gregory
+  // basis, on regular and irregular sub-patches, weights and creases included.
+  const creased = cube({ vertexWeights: [1, 0.5, 0, 1, 0.25, 1, 0.75, 1], edgeWeights: [0, 1, 1, 0.5, 1, 1, 0, 1, 1, 1, 1, 1] });
+  for (const mesh of [grid(7, 6), creased]) {
+    const surface = new LatticeSurface(mesh);
+    for (const n of [1, 3, 6]) {
+      const plan = surface.plan(n);
+      const positions = new Float64Array(3 * plan.nSplit);
+      const normals = new Float64Array(3 * plan.nSplit);
+      surface.evaluateInto(n, positions, normals);
+      const u = Float64Array.from(plan.homeSample, (s) => plan.gridU[s]);
+      const v = Float64Array.from(plan.homeSample, (s) => plan.gridV[s]);
+      const direct = surface.evaluate(plan.homePatch, u, v);
+      for (let k = 0; k < positions.length; k++) {
+        assert.ok(Math.abs(positions[k] - direct.points[k]) < 1e-12 * surface.scale, `n=${n} position ${k}`);
+        assert.ok(Math.abs(normals[k] - direct.normals[k]) < 1e-9, `n=${n} normal ${k}`);
       }
     }
   }

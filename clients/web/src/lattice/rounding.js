@@ -10,7 +10,7 @@
 // leaving v in f (0..H-1); cut half-edge r (increasing order) adds boundary points H + 2r (near
 // its source) and H + 2r + 1 (near its target); ghost vertices follow.
 
-import { CooBuilder, multiply, selectRows, vstack } from "./sparse.js";
+import { CooBuilder, emptyRows, multiply, selectRows, vstack } from "./sparse.js";
 import { LatticeMeshError, buildTopology } from "./topology.js";
 
 /**
@@ -22,7 +22,12 @@ import { LatticeMeshError, buildTopology } from "./topology.js";
  * @property {Csr} m1Point      (nM1, V) M1 vertices, ghosts included
  * @property {Csr} control      (20 P, nM1) Gregory control points from the M1 vertices, slot
  *                              order of gregory.js (two products cost fewer multiply-adds than
- *                              the rows composed over the lattice vertices)
+ *                              the rows composed over the lattice vertices); rows listed in
+ *                              controlCopies are empty
+ * @property {Int32Array} controlCopies (row, source row) pairs: control rows that equal an
+ *                              earlier computed row (shared corners and edge points, the f_u
+ *                              slots of regular sub-patches) and are copied, not multiplied
+ * @property {Uint8Array} regular (P) 1 for sub-patches that are bicubic Bezier patches
  * @property {Csr} centroid     (F1, V) M1 face centroids (exact limit points)
  * @property {Csr} fourierCos   (F1, nM1) Fourier tangent T1 of each M1 face, from the M1 vertices
  * @property {Csr} fourierSin   (F1, nM1) Fourier tangent T2 (T1 x T2 = limit normal)
@@ -192,7 +197,18 @@ export function buildStencil(mesh) {
   const patchVertexCount = nPoints; // every non-ghost M1 vertex has a sub-patch
   const c0 = firstCorner(m1, patchVertexCount);
   const patches = patchControls(m1, c0);
-  const control = multiply(patches.control, vstack(vstack(data.centroid, data.handle), data.nu));
+  const composed = multiply(patches.control, vstack(vstack(data.centroid, data.handle), data.nu));
+  const regular = regularPatches(composed, patchVertexCount);
+  const shared = new Uint8Array(composed.nRows);
+  const copies = Array.from(patches.copies);
+  for (let p = 0; p < patchVertexCount; p++) {
+    if (!regular[p]) continue;
+    for (let k = 0; k < 4; k++) {
+      shared[20 * p + 16 + k] = 1;
+      copies.push(20 * p + 16 + k, 20 * p + INNER_SLOTS[k]);
+    }
+  }
+  const control = emptyRows(composed, shared);
   const centroid = multiply(data.centroid, w1Full);
 
   // Where lattice vertices land (2.6): V-face centroid, or the crease/boundary point: the
@@ -211,6 +227,8 @@ export function buildStencil(mesh) {
 
   return {
     control,
+    controlCopies: Int32Array.from(copies),
+    regular,
     m1Point: w1Full,
     centroid,
     fourierCos: data.cos,
@@ -399,6 +417,10 @@ function patchControls(m1, c0) {
   const handleCol = new Int32Array(12);
   const c = new Int32Array(4);
   const cosk = new Float64Array(4);
+  const firstOfFace = new Int32Array(F).fill(-1);
+  const firstOfHandle = new Int32Array(Hm).fill(-1);
+  const copies = new Int32Array(2 * 12 * P);
+  let nCopies = 0;
   // f = e_X (1 - c_Y/3 - 2 c_X/3) + X c_Y/3 + e_Y 2 c_X/3 + (nu_self - nu_other)/2
   const pushPoint = (/** @type {number} */ row, /** @type {number} */ point, /** @type {number} */ scale) => {
     out.push(row, faceCol[point], scale);
@@ -425,7 +447,20 @@ function patchControls(m1, c0) {
       handleCol[4 + k] = F + nuHalfedge(EDGE_POINT_HANDLE[k], c, nxt, prv);
     }
     const base = 20 * p;
-    for (let point = 0; point < 12; point++) pushPoint(base + BOUNDARY_SLOTS[point], point, 1);
+    // Corners are M1 face centroids and edge points belong to one M1 half-edge: each is
+    // computed in the first sub-patch that has it and copied into the others.
+    for (let point = 0; point < 12; point++) {
+      const row = base + BOUNDARY_SLOTS[point];
+      const first = point < 4 ? firstOfFace : firstOfHandle;
+      const key = point < 4 ? faceCol[point] : handleCol[point] - F;
+      if (first[key] >= 0) {
+        copies[nCopies++] = row;
+        copies[nCopies++] = first[key];
+      } else {
+        first[key] = row;
+        pushPoint(row, point, 1);
+      }
+    }
     for (const [target, X, eX, eY, kx, ky, self, other] of FACE_POINTS) {
       const row = base + target;
       pushPoint(row, eX, 1 - cosk[ky] / 3 - (2 * cosk[kx]) / 3);
@@ -435,8 +470,51 @@ function patchControls(m1, c0) {
       out.push(row, Nc(nuHalfedge(other, c, nxt, prv)), -0.5);
     }
   }
-  return { control: out.toCsr(), faces, edges };
+  return { control: out.toCsr(), copies: copies.slice(0, nCopies), faces, edges };
 }
+
+/**
+ * Sub-patches whose f_u and f_v rows agree in all four inner slots (every M1 vertex around is
+ * surrounded by quads: most of a quad-dominant lattice). Such a patch is the bicubic Bezier
+ * patch of its 16-point net; its f_u slots are copies of the f_v slots, not products.
+ * @param {Csr} control (20 P, nM1)
+ * @param {number} P
+ * @returns {Uint8Array} (P) 1 where regular
+ */
+function regularPatches(control, P) {
+  const { indptr, indices, data } = control;
+  const difference = new Float64Array(control.nCols);
+  const regular = new Uint8Array(P);
+  for (let p = 0; p < P; p++) {
+    let worst = 0;
+    for (let k = 0; k < 4 && worst <= REGULAR_ROW_TOLERANCE; k++) {
+      const a = 20 * p + INNER_SLOTS[k];
+      const b = 20 * p + 16 + k;
+      for (let q = indptr[a]; q < indptr[a + 1]; q++) difference[indices[q]] += data[q];
+      for (let q = indptr[b]; q < indptr[b + 1]; q++) difference[indices[q]] -= data[q];
+      let sum = 0;
+      for (const r of [a, b]) {
+        for (let q = indptr[r]; q < indptr[r + 1]; q++) {
+          sum += Math.abs(difference[indices[q]]);
+          difference[indices[q]] = 0;
+        }
+      }
+      worst = Math.max(worst, sum);
+    }
+    regular[p] = worst <= REGULAR_ROW_TOLERANCE ? 1 : 0;
+  }
+  return regular;
+}
+
+/** Inner slots (1,1), (2,1), (2,2), (1,2) whose f_u partners are slots 16..19. */
+const INNER_SLOTS = [slot(1, 1), slot(2, 1), slot(2, 2), slot(1, 2)];
+
+/**
+ * Largest sum of |f_u - f_v| row coefficients of a regular sub-patch: round-off. The rows sum
+ * to one, so the position difference this allows is at most the tolerance times the extent
+ * of the row's M1 points.
+ */
+const REGULAR_ROW_TOLERANCE = 1e-12;
 
 // Boundary points in push order: corners b00, b30, b33, b03, then the edge points b10, b20,
 // b31, b32, b13, b23, b01, b02 (the order of the core's dictionary).

@@ -230,6 +230,27 @@ export function selectRows(A, rows) {
 }
 
 /**
+ * A with the rows where `drop` is set emptied (same shape): for rows computed elsewhere.
+ * @param {Csr} A
+ * @param {Uint8Array} drop (nRows)
+ * @returns {Csr}
+ */
+export function emptyRows(A, drop) {
+  const indptr = new Int32Array(A.nRows + 1);
+  for (let r = 0; r < A.nRows; r++) {
+    indptr[r + 1] = indptr[r] + (drop[r] ? 0 : A.indptr[r + 1] - A.indptr[r]);
+  }
+  const indices = new Int32Array(indptr[A.nRows]);
+  const data = new Float64Array(indptr[A.nRows]);
+  for (let r = 0; r < A.nRows; r++) {
+    if (drop[r]) continue;
+    indices.set(A.indices.subarray(A.indptr[r], A.indptr[r + 1]), indptr[r]);
+    data.set(A.data.subarray(A.indptr[r], A.indptr[r + 1]), indptr[r]);
+  }
+  return { nRows: A.nRows, nCols: A.nCols, indptr, indices, data };
+}
+
+/**
  * [A; B] stacked vertically (same column count).
  * @param {Csr} A
  * @param {Csr} B

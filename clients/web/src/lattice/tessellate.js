@@ -8,6 +8,7 @@
 
 import { basisAt, gridBasis } from "./gregory.js";
 import { buildStencil } from "./rounding.js";
+import { evaluatePatchGrid, twistTable } from "./patchgrid.js";
 import { multiplyPoints } from "./sparse.js";
 
 /**
@@ -19,10 +20,8 @@ import { multiplyPoints } from "./sparse.js";
  * @property {number} nSplit       render vertices (crease sheets separate)
  * @property {number} nWelded      welded vertices (closed lattice -> closed 2-manifold)
  * @property {number} nTriangles   2 n^2 P
- * @property {Float64Array} bernstein (8 (n+1)) cubic Bernstein values and derivatives at i/n
- * @property {Float64Array} W      (20 S) Gregory basis at every grid sample, S = (n+1)^2
- * @property {Float64Array} Wu     (20 S) d/du
- * @property {Float64Array} Wv     (20 S) d/dv
+ * @property {Float64Array} twist  (12 S) the f_u corner terms at every grid sample, S = (n+1)^2
+ *                                (patchgrid.js)
  * @property {Int32Array} homeAt (P S) split vertex whose home each grid sample is, or -1
  * @property {Float64Array} gridU  (S)
  * @property {Float64Array} gridV  (S)
@@ -151,25 +150,12 @@ export function buildPlan(stencil, n) {
   const homeAt = new Int32Array(P * S).fill(-1);
   for (let r = 0; r < nSplit; r++) homeAt[first[r]] = r;
   const basis = gridBasis(n);
-  const bernstein = new Float64Array(8 * n1);
-  for (let i = 0; i < n1; i++) {
-    const t = i / n;
-    const c = 1 - t;
-    bernstein.set(
-      [c * c * c, 3 * t * c * c, 3 * t * t * c, t * t * t],
-      8 * i,
-    );
-    bernstein.set([-3 * c * c, 3 * c * c - 6 * t * c, 6 * t * c - 3 * t * t, 3 * t * t], 8 * i + 4);
-  }
   return {
     n,
     nSplit,
     nWelded,
     nTriangles,
-    bernstein,
-    W: basis.W,
-    Wu: basis.Wu,
-    Wv: basis.Wv,
+    twist: twistTable(basis, S),
     homeAt,
     gridU: basis.u,
     gridV: basis.v,
@@ -309,7 +295,15 @@ export class LatticeSurface {
     this.scale = diagonal(X);
     this.normalFloor = NORMAL_FLOOR * this.scale;
     multiplyPoints(this.stencil.m1Point, X, this.m1Points);
-    multiplyPoints(this.stencil.control, this.m1Points, this.control);
+    const C = multiplyPoints(this.stencil.control, this.m1Points, this.control);
+    const copies = this.stencil.controlCopies;
+    for (let k = 0; k < copies.length; k += 2) {
+      const to = 3 * copies[k];
+      const from = 3 * copies[k + 1];
+      C[to] = C[from];
+      C[to + 1] = C[from + 1];
+      C[to + 2] = C[from + 2];
+    }
     multiplyPoints(this.stencil.fourierCos, this.m1Points, this.tangent1);
     multiplyPoints(this.stencil.fourierSin, this.m1Points, this.tangent2);
   }
@@ -340,128 +334,14 @@ export class LatticeSurface {
    */
   evaluateInto(n, positions, normals) {
     const plan = this.plan(n);
-    const { bernstein: B, W, Wu, Wv, homeAt } = plan;
-    const n1 = n + 1;
-    const S = n1 * n1;
+    const { homeAt, twist } = plan;
     if (_bad.length < plan.nSplit) _bad = new Int32Array(plan.nSplit);
-    const bad = _bad;
     let nBad = 0;
-    const C = this.control;
-    const tiny = REGULAR_TOLERANCE * this.scale;
+    const { nPatches, regular } = this.stencil;
     const floor2 = this.normalFloor * this.normalFloor;
-    for (let p = 0, P = this.stencil.nPatches; p < P; p++) {
-      const cb = 60 * p;
-      // Where f_u == f_v in all four inner slots (every M1 vertex surrounded by quads: most of
-      // a quad-dominant lattice) the Gregory patch is the bicubic Bezier patch of its 16-point
-      // net, a tensor product: per grid row j, the net's columns combined in v (p: values,
-      // q: d/dv), then 4 terms per sample.
-      let gap = 0;
-      for (let k = 0; k < 4; k++) {
-        const a = cb + 3 * INNER_SLOTS[k];
-        const b = cb + 48 + 3 * k;
-        gap = Math.max(gap, Math.abs(C[a] - C[b]), Math.abs(C[a + 1] - C[b + 1]), Math.abs(C[a + 2] - C[b + 2]));
-      }
-      const regular = gap <= tiny;
-      for (let j = 0, s = 0, home = p * S; j < n1; j++) {
-        const a0 = B[8 * j];
-        const a1 = B[8 * j + 1];
-        const a2 = B[8 * j + 2];
-        const a3 = B[8 * j + 3];
-        const d0 = B[8 * j + 4];
-        const d1 = B[8 * j + 5];
-        const d2 = B[8 * j + 6];
-        const d3 = B[8 * j + 7];
-      const p0x = a0 * C[cb + 0] + a1 * C[cb + 12] + a2 * C[cb + 24] + a3 * C[cb + 36];
-      const p0y = a0 * C[cb + 1] + a1 * C[cb + 13] + a2 * C[cb + 25] + a3 * C[cb + 37];
-      const p0z = a0 * C[cb + 2] + a1 * C[cb + 14] + a2 * C[cb + 26] + a3 * C[cb + 38];
-      const p1x = a0 * C[cb + 3] + a1 * C[cb + 15] + a2 * C[cb + 27] + a3 * C[cb + 39];
-      const p1y = a0 * C[cb + 4] + a1 * C[cb + 16] + a2 * C[cb + 28] + a3 * C[cb + 40];
-      const p1z = a0 * C[cb + 5] + a1 * C[cb + 17] + a2 * C[cb + 29] + a3 * C[cb + 41];
-      const p2x = a0 * C[cb + 6] + a1 * C[cb + 18] + a2 * C[cb + 30] + a3 * C[cb + 42];
-      const p2y = a0 * C[cb + 7] + a1 * C[cb + 19] + a2 * C[cb + 31] + a3 * C[cb + 43];
-      const p2z = a0 * C[cb + 8] + a1 * C[cb + 20] + a2 * C[cb + 32] + a3 * C[cb + 44];
-      const p3x = a0 * C[cb + 9] + a1 * C[cb + 21] + a2 * C[cb + 33] + a3 * C[cb + 45];
-      const p3y = a0 * C[cb + 10] + a1 * C[cb + 22] + a2 * C[cb + 34] + a3 * C[cb + 46];
-      const p3z = a0 * C[cb + 11] + a1 * C[cb + 23] + a2 * C[cb + 35] + a3 * C[cb + 47];
-      const q0x = d0 * C[cb + 0] + d1 * C[cb + 12] + d2 * C[cb + 24] + d3 * C[cb + 36];
-      const q0y = d0 * C[cb + 1] + d1 * C[cb + 13] + d2 * C[cb + 25] + d3 * C[cb + 37];
-      const q0z = d0 * C[cb + 2] + d1 * C[cb + 14] + d2 * C[cb + 26] + d3 * C[cb + 38];
-      const q1x = d0 * C[cb + 3] + d1 * C[cb + 15] + d2 * C[cb + 27] + d3 * C[cb + 39];
-      const q1y = d0 * C[cb + 4] + d1 * C[cb + 16] + d2 * C[cb + 28] + d3 * C[cb + 40];
-      const q1z = d0 * C[cb + 5] + d1 * C[cb + 17] + d2 * C[cb + 29] + d3 * C[cb + 41];
-      const q2x = d0 * C[cb + 6] + d1 * C[cb + 18] + d2 * C[cb + 30] + d3 * C[cb + 42];
-      const q2y = d0 * C[cb + 7] + d1 * C[cb + 19] + d2 * C[cb + 31] + d3 * C[cb + 43];
-      const q2z = d0 * C[cb + 8] + d1 * C[cb + 20] + d2 * C[cb + 32] + d3 * C[cb + 44];
-      const q3x = d0 * C[cb + 9] + d1 * C[cb + 21] + d2 * C[cb + 33] + d3 * C[cb + 45];
-      const q3y = d0 * C[cb + 10] + d1 * C[cb + 22] + d2 * C[cb + 34] + d3 * C[cb + 46];
-      const q3z = d0 * C[cb + 11] + d1 * C[cb + 23] + d2 * C[cb + 35] + d3 * C[cb + 47];
-        for (let i = 0; i < n1; i++, s++, home++) {
-          const r = homeAt[home];
-          if (r < 0) continue;
-          let x = 0;
-          let y = 0;
-          let z = 0;
-          let ux = 0;
-          let uy = 0;
-          let uz = 0;
-          let vx = 0;
-          let vy = 0;
-          let vz = 0;
-          if (regular) {
-            const b0 = B[8 * i];
-            const b1 = B[8 * i + 1];
-            const b2 = B[8 * i + 2];
-            const b3 = B[8 * i + 3];
-            const e0 = B[8 * i + 4];
-            const e1 = B[8 * i + 5];
-            const e2 = B[8 * i + 6];
-            const e3 = B[8 * i + 7];
-            x = b0 * p0x + b1 * p1x + b2 * p2x + b3 * p3x;
-            y = b0 * p0y + b1 * p1y + b2 * p2y + b3 * p3y;
-            z = b0 * p0z + b1 * p1z + b2 * p2z + b3 * p3z;
-            ux = e0 * p0x + e1 * p1x + e2 * p2x + e3 * p3x;
-            uy = e0 * p0y + e1 * p1y + e2 * p2y + e3 * p3y;
-            uz = e0 * p0z + e1 * p1z + e2 * p2z + e3 * p3z;
-            vx = b0 * q0x + b1 * q1x + b2 * q2x + b3 * q3x;
-            vy = b0 * q0y + b1 * q1y + b2 * q2y + b3 * q3y;
-            vz = b0 * q0z + b1 * q1z + b2 * q2z + b3 * q3z;
-          } else {
-            for (let k = 0, w = 20 * s, c = cb; k < 20; k++, w++, c += 3) {
-              const cx = C[c];
-              const cy = C[c + 1];
-              const cz = C[c + 2];
-              x += W[w] * cx;
-              y += W[w] * cy;
-              z += W[w] * cz;
-              ux += Wu[w] * cx;
-              uy += Wu[w] * cy;
-              uz += Wu[w] * cz;
-              vx += Wv[w] * cx;
-              vy += Wv[w] * cy;
-              vz += Wv[w] * cz;
-            }
-          }
-          const out = 3 * r;
-          positions[out] = x;
-          positions[out + 1] = y;
-          positions[out + 2] = z;
-          const nx = uy * vz - uz * vy;
-          const ny = uz * vx - ux * vz;
-          const nz = ux * vy - uy * vx;
-          const length2 = nx * nx + ny * ny + nz * nz;
-          const sum = ux * ux + uy * uy + uz * uz + vx * vx + vy * vy + vz * vz;
-          // The clear pass of `unitCross` without square roots (a2 + b2 <= (|a| + |b|)^2 <=
-          // 2 (a2 + b2)); anything doubtful is settled in #fixNormals.
-          if (length2 > 4e-16 * sum * sum && sum > floor2) {
-            const inv = 1 / Math.sqrt(length2);
-            normals[out] = nx * inv;
-            normals[out + 1] = ny * inv;
-            normals[out + 2] = nz * inv;
-          } else {
-            bad[nBad++] = r;
-          }
-        }
-      }
+    for (let p = 0; p < nPatches; p++) {
+      const corners = regular[p] ? null : twist;
+      nBad = evaluatePatchGrid(this.control, p, n, homeAt, corners, positions, normals, _bad, nBad, floor2);
     }
     this.#fixNormals(plan, normals, nBad);
     return plan;
@@ -758,15 +638,6 @@ function surfaceNormal(C, p, u, v, floor, normals, o, points) {
 /** @param {number} t */
 const clamp01 = (t) => Math.min(Math.max(t, 0), 1);
 
-/** Inner slots (1,1), (2,1), (2,2), (1,2) whose f_u partners are slots 16..19. */
-const INNER_SLOTS = [5, 6, 10, 9];
-
-/**
- * Largest |f_v - f_u|, relative to the diagonal, up to which a sub-patch is evaluated as the
- * bicubic Bezier patch of its net: the difference is round-off there, and the position error
- * it leaves is at most 4 times this (the inner basis weights are at most 1).
- */
-const REGULAR_TOLERANCE = 1e-12;
 
 /** Derivative scale below which a normal counts as undefined, relative to the diagonal. */
 const NORMAL_FLOOR = 1e-9;
