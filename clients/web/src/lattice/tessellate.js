@@ -18,7 +18,6 @@ import { multiplyPoints } from "./sparse.js";
  * @typedef {object} TessellationPlan
  * @property {number} n
  * @property {number} nSplit       render vertices (crease sheets separate)
- * @property {number} nWelded      welded vertices (closed lattice -> closed 2-manifold)
  * @property {number} nTriangles   2 n^2 P
  * @property {Float64Array} twist  (12 S) the f_u corner terms at every grid sample, S = (n+1)^2
  *                                (patchgrid.js)
@@ -30,8 +29,11 @@ import { multiplyPoints } from "./sparse.js";
  * @property {Int32Array} cornerRows  split vertices that are sub-patch corners (ascending)
  * @property {Int32Array} cornerFaces their M1 faces
  * @property {Uint32Array} splitFaces (3T) triangles over split vertices
- * @property {Int32Array} weld       (nSplit) welded vertex of each split vertex
- * @property {Uint32Array} faces     (3T) triangles over welded vertices
+ *
+ * @typedef {object} WeldedPlan
+ * @property {number} nWelded      welded vertices (closed lattice -> closed 2-manifold)
+ * @property {Int32Array} weld     (nSplit) welded vertex of each split vertex
+ * @property {Uint32Array} faces   (3T) triangles over welded vertices
  */
 
 /**
@@ -45,32 +47,13 @@ export function buildPlan(stencil, n) {
     throw new RangeError(`tessellation number n=${n} must be an integer >= 1`);
   }
   const { m1, nPatches: P } = stencil;
-  const nReal = stencil.nRealM1Faces;
-  const F1 = m1.nFaces;
-  const E1 = m1.nEdges;
   const n1 = n + 1;
   const S = n1 * n1;
 
   // Split keying: faces and edges as they are.
-  const identityF = Int32Array.from({ length: F1 }, (_, f) => f);
-  const identityE = Int32Array.from({ length: E1 }, (_, e) => e);
+  const identityF = Int32Array.from({ length: m1.nFaces }, (_, f) => f);
+  const identityE = Int32Array.from({ length: m1.nEdges }, (_, e) => e);
   const splitIds = gridIds(stencil, n, identityF, identityE);
-  // Welded keying: ghost faces, and the boundary curves between two ghost faces, by canonical
-  // key. An edge with one face looks up face -1, which (as numpy indexing does in the core)
-  // means the last face.
-  const faceKey = Int32Array.from(identityF, (f) => (f >= nReal ? nReal + stencil.ghostKey[f] : f));
-  const eFaces = edgeFaces(m1);
-  const isGhost = (/** @type {number} */ f) => (f < 0 ? F1 - 1 : f) >= nReal;
-  const edgeKey = identityE.slice();
-  for (let e = 0; e < E1; e++) {
-    if (isGhost(eFaces[2 * e]) && isGhost(eFaces[2 * e + 1])) {
-      const a = m1.edges[2 * e];
-      const realEnd = a < P ? a : m1.edges[2 * e + 1];
-      edgeKey[e] = E1 + stencil.vertexKeyOfM1[realEnd];
-    }
-  }
-  const weldedIds = gridIds(stencil, n, faceKey, edgeKey);
-
   // np.unique over split keys: rank = position among sorted distinct keys; first occurrence.
   let maxKey = 0;
   for (let k = 0; k < splitIds.length; k++) if (splitIds[k] > maxKey) maxKey = splitIds[k];
@@ -90,18 +73,6 @@ export function buildPlan(stencil, n) {
   for (let r = 0; r < nSplit; r++) {
     homePatch[r] = Math.floor(first[r] / S);
     homeSample[r] = first[r] - homePatch[r] * S;
-  }
-  // Welded ids numbered in order of first appearance among split vertices, so that the weld
-  // is the identity wherever nothing merges.
-  let maxWeld = 0;
-  for (let k = 0; k < weldedIds.length; k++) if (weldedIds[k] > maxWeld) maxWeld = weldedIds[k];
-  const weldOf = new Int32Array(maxWeld + 1).fill(-1);
-  const weld = new Int32Array(nSplit);
-  let nWelded = 0;
-  for (let r = 0; r < nSplit; r++) {
-    const key = weldedIds[first[r]];
-    if (weldOf[key] < 0) weldOf[key] = nWelded++;
-    weld[r] = weldOf[key];
   }
   const cornerFace = new Int32Array(nSplit).fill(-1); // M1 face of sub-patch corner vertices
   const cornerSamples = [0, n, S - 1, S - 1 - n]; // (0,0), (n,0), (n,n), (0,n)
@@ -124,7 +95,6 @@ export function buildPlan(stencil, n) {
 
   const nTriangles = 2 * n * n * P;
   const splitFaces = new Uint32Array(3 * nTriangles);
-  const faces = new Uint32Array(3 * nTriangles);
   let t = 0;
   for (let p = 0; p < P; p++) {
     const row = p * S;
@@ -144,7 +114,6 @@ export function buildPlan(stencil, n) {
       }
     }
   }
-  for (let k = 0; k < splitFaces.length; k++) faces[k] = weld[splitFaces[k]];
 
   // The split vertex whose home each grid sample is, -1 where none (evaluated once each).
   const homeAt = new Int32Array(P * S).fill(-1);
@@ -153,7 +122,6 @@ export function buildPlan(stencil, n) {
   return {
     n,
     nSplit,
-    nWelded,
     nTriangles,
     twist: twistTable(basis, S),
     homeAt,
@@ -164,9 +132,52 @@ export function buildPlan(stencil, n) {
     cornerRows,
     cornerFaces,
     splitFaces,
-    weld,
-    faces,
   };
+}
+
+/**
+ * The welded keying of a plan, for `tessellate` (rendering needs only the split one): ghost
+ * faces, and the boundary curves between two ghost faces, by canonical key.
+ * @param {RoundingStencil} stencil
+ * @param {TessellationPlan} plan
+ * @returns {WeldedPlan}
+ */
+function weldPlan(stencil, plan) {
+  const { m1, nPatches: P } = stencil;
+  const { n, nSplit } = plan;
+  const nReal = stencil.nRealM1Faces;
+  const F1 = m1.nFaces;
+  const E1 = m1.nEdges;
+  const faceKey = Int32Array.from({ length: F1 }, (_, f) => (f >= nReal ? nReal + stencil.ghostKey[f] : f));
+  // An edge with one face looks up face -1, which (as numpy indexing does in the core) means
+  // the last face.
+  const eFaces = edgeFaces(m1);
+  const isGhost = (/** @type {number} */ f) => (f < 0 ? F1 - 1 : f) >= nReal;
+  const edgeKey = Int32Array.from({ length: E1 }, (_, e) => e);
+  for (let e = 0; e < E1; e++) {
+    if (isGhost(eFaces[2 * e]) && isGhost(eFaces[2 * e + 1])) {
+      const a = m1.edges[2 * e];
+      const realEnd = a < P ? a : m1.edges[2 * e + 1];
+      edgeKey[e] = E1 + stencil.vertexKeyOfM1[realEnd];
+    }
+  }
+  const weldedIds = gridIds(stencil, n, faceKey, edgeKey);
+  // Numbered in order of first appearance among split vertices, so that the weld is the
+  // identity wherever nothing merges.
+  let maxWeld = 0;
+  for (let k = 0; k < weldedIds.length; k++) if (weldedIds[k] > maxWeld) maxWeld = weldedIds[k];
+  const weldOf = new Int32Array(maxWeld + 1).fill(-1);
+  const weld = new Int32Array(nSplit);
+  const S = (n + 1) * (n + 1);
+  let nWelded = 0;
+  for (let r = 0; r < nSplit; r++) {
+    const key = weldedIds[plan.homePatch[r] * S + plan.homeSample[r]];
+    if (weldOf[key] < 0) weldOf[key] = nWelded++;
+    weld[r] = weldOf[key];
+  }
+  const faces = new Uint32Array(plan.splitFaces.length);
+  for (let k = 0; k < faces.length; k++) faces[k] = weld[plan.splitFaces[k]];
+  return { nWelded, weld, faces };
 }
 
 /**
@@ -253,6 +264,9 @@ export class LatticeSurface {
   /** Projection seeds for the current positions, built on first use. */
   /** @type {{xyz: Float64Array, patch: Int32Array, u: Float64Array, v: Float64Array} | null} */
   #seedCache = null;
+  /** Welded keyings of the plans, built on first use by `tessellate`. */
+  /** @type {Map<number, WeldedPlan>} */
+  #welded = new Map();
 
   /**
    * @param {LatticeMesh} mesh
@@ -383,34 +397,40 @@ export class LatticeSurface {
    */
   tessellate(n) {
     const plan = this.plan(n);
+    let welded = this.#welded.get(n);
+    if (welded === undefined) {
+      welded = weldPlan(this.stencil, plan);
+      this.#welded.set(n, welded);
+    }
+    const { nWelded, weld, faces } = welded;
     const points = new Float64Array(3 * plan.nSplit);
     const splitNormals = new Float64Array(3 * plan.nSplit);
     this.evaluateInto(n, points, splitNormals);
-    if (plan.nWelded === plan.nSplit) {
+    if (nWelded === plan.nSplit) {
       return {
         vertices: points,
-        faces: plan.faces,
+        faces,
         normals: splitNormals,
-        splitVertices: plan.weld,
+        splitVertices: weld,
         splitFaces: plan.splitFaces,
         splitNormals,
         nTriangles: plan.nTriangles,
       };
     }
-    const vertices = new Float64Array(3 * plan.nWelded);
-    const normals = new Float64Array(3 * plan.nWelded);
+    const vertices = new Float64Array(3 * nWelded);
+    const normals = new Float64Array(3 * nWelded);
     for (let r = 0; r < plan.nSplit; r++) {
-      const w = 3 * plan.weld[r];
+      const w = 3 * weld[r];
       for (let d = 0; d < 3; d++) {
         vertices[w + d] = points[3 * r + d];
         normals[w + d] += splitNormals[3 * r + d];
       }
     }
     let area = null;
-    for (let w = 0; w < plan.nWelded; w++) {
+    for (let w = 0; w < nWelded; w++) {
       let len = Math.hypot(normals[3 * w], normals[3 * w + 1], normals[3 * w + 2]);
       if (len <= 1e-300) {
-        area ??= areaNormals(vertices, plan.faces, plan.nWelded);
+        area ??= areaNormals(vertices, faces, nWelded);
         for (let d = 0; d < 3; d++) normals[3 * w + d] = area[3 * w + d];
         len = Math.hypot(normals[3 * w], normals[3 * w + 1], normals[3 * w + 2]);
       }
@@ -419,9 +439,9 @@ export class LatticeSurface {
     }
     return {
       vertices,
-      faces: plan.faces,
+      faces: faces,
       normals,
-      splitVertices: plan.weld,
+      splitVertices: weld,
       splitFaces: plan.splitFaces,
       splitNormals,
       nTriangles: plan.nTriangles,
