@@ -186,15 +186,49 @@ async def test_triangle_count_follows_the_formula_and_lod_swaps_free_memory(conf
     patches = info["n_patches"]
     baseline = None
     for n in (1, 2, 5, 8, 3):
+        frames = await page.evaluate("window.latticeApp.state().frames")
         count = await page.evaluate(f"window.latticeApp.setTessellation({n})")
         assert count == 2 * n * n * patches
         assert await page.evaluate("window.latticeApp.triangleCount()") == count
-        await until(page, "window.latticeApp.state().frames > 0")
+        # renderer.info counts a geometry once a frame has drawn it
+        await until(page, f"window.latticeApp.state().frames > {frames}")
         memory = await page.evaluate("window.latticeApp.rendererInfo()")
         baseline = baseline or memory["geometries"]
         assert memory["geometries"] == baseline  # the old geometry was disposed
     shown = await page.evaluate("document.getElementById('tris').textContent")
     assert shown.replace(",", "").startswith(str(2 * 9 * patches))
+
+
+async def test_automatic_detail_picks_the_largest_affordable_n(conference):
+    """The viewer page never set n by hand: the automatic level of detail chose it from the
+    speed it measured, as the largest n within both budgets."""
+    page = conference.viewer
+    detail = await until(page, "window.latticeApp.detail().choice && window.latticeApp.detail()")
+    choice = detail["choice"]
+    state = await page.evaluate("window.latticeApp.state()")
+    info = conference.running.server.model_info(state["nodes"]["mandible"]["model"])
+    assert choice["patches"] == info["n_patches"]
+    assert choice["softwareRendering"]  # headless Chromium here rasterises with SwiftShader
+
+    def fits(n: int) -> bool:
+        return (
+            choice["msPerVertex"] * choice["patches"] * n * n <= choice["msBudget"]
+            and 2 * choice["patches"] * n * n <= choice["triangleBudget"]
+        )
+
+    assert detail["auto"] and state["auto"] and detail["n"] == choice["n"] == state["n"]
+    assert choice["n"] == 1 or fits(choice["n"])
+    assert choice["n"] == 16 or not fits(choice["n"] + 1)
+    assert state["triangles"] == 2 * choice["n"] ** 2 * choice["patches"]
+    # Setting n by hand turns it off; turning it on chooses again.
+    await page.evaluate("window.latticeApp.setTessellation(3)")
+    assert (await page.evaluate("window.latticeApp.detail()"))["auto"] is False
+    assert not await page.evaluate("document.getElementById('lod-auto').checked")
+    await page.evaluate("window.latticeApp.setAutoDetail(true)")
+    again = await until(
+        page, "(d => d.choice && d.n === d.choice.n && d)(window.latticeApp.detail())"
+    )
+    assert again["auto"] and await page.evaluate("document.getElementById('lod-auto').checked")
 
 
 def _model_pixels(png: bytes) -> tuple[np.ndarray, float]:

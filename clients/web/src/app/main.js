@@ -29,6 +29,8 @@ const STAGE = new Set(["host", "presenter", "bot"]);
 const PIN = 0xffcc00;
 const IDENTITY = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
 const POINTER_COLORS = [0x4cc9f0, 0xf72585, 0x80ed99, 0xffa62b, 0xb388eb];
+/** Warm re-tessellation of every shown node (a lattice edit) the automatic detail allows. */
+const AUTO_DETAIL_MS = 10;
 const STENCIL_CACHE = 32; // stencils of custom weight sets kept (a few MB at most)
 
 /**
@@ -80,7 +82,11 @@ class App {
     const params = new URLSearchParams(location.hash.slice(1));
     this.token = params.get("token") ?? new URLSearchParams(location.search).get("token") ?? "";
     /** One object for every adjustable setting. */
-    this.state = { n: 4, tool: "orbit", follow: false, gizmo: /** @type {string | null} */ (null) };
+    this.state = { n: 4, auto: true, tool: "orbit", follow: false, gizmo: /** @type {string | null} */ (null) };
+    /** The automatic level of detail's last choice and the figures it came from. */
+    /** @type {ReturnType<Viewer["affordableDetail"]> | null} */
+    this.detail = null;
+    this.autoPending = false;
     this.viewer = new Viewer($("view"));
     /** @type {Map<string, Promise<Model>>} */
     this.models = new Map();
@@ -191,6 +197,7 @@ class App {
       if (!scene.nodes.has(id)) {
         this.entries.delete(id);
         this.viewer.removeNode(id);
+        this.requestAutoDetail();
       }
     }
     for (const id of scene.nodes.keys()) this.ensureView(id);
@@ -365,6 +372,7 @@ class App {
         }
         this.requestRefresh();
         this.showTriangles();
+        this.requestAutoDetail();
       })
       .catch((err) => toast(`${userMessage("model")} ${err.message ?? err}`));
   }
@@ -526,6 +534,27 @@ class App {
     if (!edit && this.viewer.selected) this.viewer.select(null);
   }
 
+  /** Choose the level of detail once the models being loaded now are in (auto mode only). */
+  requestAutoDetail() {
+    if (!this.state.auto || this.autoPending) return;
+    this.autoPending = true;
+    window.setTimeout(() => {
+      this.autoPending = false;
+      if (!this.state.auto || this.viewer.nodes.size === 0) return;
+      this.detail = this.viewer.affordableDetail(AUTO_DETAIL_MS);
+      if (this.detail.n !== this.viewer.n) this.applyTessellation(this.detail.n);
+    }, 50);
+  }
+
+  /** @param {number} n */
+  applyTessellation(n) {
+    this.state.n = n;
+    $("lod").value = String(n);
+    this.viewer.setTessellation(n);
+    this.updateOverlays();
+    this.showTriangles();
+  }
+
   showTriangles() {
     $("tris").textContent = `${this.viewer.triangleCount().toLocaleString("en")} triangles`;
   }
@@ -631,6 +660,7 @@ class App {
   wire() {
     const canvas = this.viewer.canvas;
     $("lod").oninput = () => this.api.setTessellation(Number($("lod").value));
+    $("lod-auto").onchange = () => this.api.setAutoDetail($("lod-auto").checked);
     for (const radio of document.querySelectorAll('input[name="tool"]')) {
       radio.addEventListener("change", (e) => (this.state.tool = /** @type {HTMLInputElement} */ (e.target).value));
     }
@@ -737,6 +767,7 @@ class App {
           epoch: app.conn.epoch,
           seq: app.conn.seq,
           n: app.viewer.n,
+          auto: app.state.auto,
           triangles: app.viewer.triangleCount(),
           frames: app.viewer.frames,
           shown: [...app.viewer.nodes.keys()],
@@ -801,16 +832,27 @@ class App {
       seek: (position) => app.submit({ type: "playback.seek", position }),
       /** @param {number} rate */
       setRate: (rate) => app.submit({ type: "playback.rate", rate }),
-      /** @param {number} n tessellation number, 1..64 */
+      /** @param {number} n tessellation number, 1..64 (turns the automatic level of detail off) */
       setTessellation(n) {
         if (!Number.isInteger(n) || n < 1 || n > 64) throw new RangeError(`n=${n} is not an integer in 1..64`);
-        app.state.n = n;
-        $("lod").value = String(n);
-        app.viewer.setTessellation(n);
-        app.updateOverlays();
-        app.showTriangles();
+        app.state.auto = false;
+        $("lod-auto").checked = false;
+        app.applyTessellation(n);
         return app.viewer.triangleCount();
       },
+      /**
+       * Automatic level of detail on or off; on, it chooses now (within 50 ms) and whenever
+       * models come or go.
+       * @param {boolean} on
+       */
+      setAutoDetail(on) {
+        app.state.auto = on;
+        $("lod-auto").checked = on;
+        if (on) app.detail = null;
+        app.requestAutoDetail();
+      },
+      /** The automatic level of detail: on or off, and its last choice with its figures. */
+      detail: () => ({ auto: app.state.auto, n: app.viewer.n, choice: app.detail }),
       triangleCount: () => app.viewer.triangleCount(),
       /** @param {number} x @param {number} y client pixels */
       pick: (x, y) => app.viewer.pick(x, y),

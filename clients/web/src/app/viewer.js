@@ -45,6 +45,12 @@ export function rowsFromMatrix(m) {
   return [e[0], e[4], e[8], e[12], e[1], e[5], e[9], e[13], e[2], e[6], e[10], e[14], 0, 0, 0, 1];
 }
 
+/** The largest tessellation number the automatic level of detail picks. */
+const MAX_AUTO_N = 16;
+/** Triangles the automatic level of detail allows on a GPU, and under software rendering. */
+const GPU_TRIANGLES = 2_000_000;
+const SOFTWARE_TRIANGLES = 150_000;
+
 export class Viewer {
   /** @param {HTMLCanvasElement} canvas */
   constructor(canvas) {
@@ -90,6 +96,12 @@ export class Viewer {
     this.onDragEnd = undefined;
     this.framed = false;
     this.frames = 0;
+    const gl = this.renderer.getContext();
+    const debug = gl.getExtension("WEBGL_debug_renderer_info");
+    /** Rasterised on the CPU (SwiftShader, llvmpipe): far fewer triangles per frame. */
+    this.softwareRendering = /swiftshader|llvmpipe|software/i.test(
+      String(gl.getParameter(debug ? debug.UNMASKED_RENDERER_WEBGL : gl.RENDERER)),
+    );
     this.pinGeometry = new THREE.SphereGeometry(1, 12, 8);
     /** @type {Map<string, THREE.Material>} */
     this.overlayMaterials = new Map();
@@ -226,6 +238,44 @@ export class Viewer {
   setTessellation(n) {
     this.n = n;
     for (const view of this.nodes.values()) this.tessellate(view);
+  }
+
+  /**
+   * The largest tessellation number (1..MAX_AUTO_N) this machine affords for the shown nodes:
+   * one warm re-tessellation of all of them (what a lattice edit costs) within `msBudget` at
+   * the speed measured now, and a triangle count its renderer draws smoothly. The speed is
+   * the fastest of a few passes at the current n into the current buffers (same values,
+   * nothing redrawn): the first ones after a model loads still run partly unoptimised.
+   * @param {number} msBudget
+   */
+  affordableDetail(msBudget) {
+    let patches = 0;
+    let vertices = 0;
+    for (const view of this.nodes.values()) {
+      patches += view.surface.nPatches;
+      vertices += view.mesh.geometry.getAttribute("position").count;
+    }
+    let fastest = Infinity;
+    for (let pass = 0, spent = 0; pass < 5 && spent < 40; pass++) {
+      const start = performance.now();
+      for (const view of this.nodes.values()) {
+        const geometry = view.mesh.geometry;
+        const positions = /** @type {Float32Array} */ (geometry.getAttribute("position").array);
+        const normals = /** @type {Float32Array} */ (geometry.getAttribute("normal").array);
+        view.surface.evaluateInto(this.n, positions, normals);
+      }
+      const ms = performance.now() - start;
+      fastest = Math.min(fastest, ms);
+      spent += ms;
+    }
+    const msPerVertex = fastest / Math.max(vertices, 1);
+    const triangleBudget = this.softwareRendering ? SOFTWARE_TRIANGLES : GPU_TRIANGLES;
+    // About n^2 render vertices and exactly 2 n^2 triangles per sub-patch.
+    const fits = (/** @type {number} */ n) =>
+      msPerVertex * patches * n * n <= msBudget && 2 * patches * n * n <= triangleBudget;
+    let n = 1;
+    while (n < MAX_AUTO_N && fits(n + 1)) n++;
+    return { n, msPerVertex, patches, msBudget, triangleBudget, softwareRendering: this.softwareRendering };
   }
 
   /** Triangles of every node at the current n (2 n^2 per sub-patch). */
