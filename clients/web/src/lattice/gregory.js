@@ -7,6 +7,9 @@
 
 export const N_CONTROL = 20;
 
+/** Inner slots (1,1), (2,1), (2,2), (1,2) whose f_u partners are slots 16..19. */
+export const INNER_SLOTS = [5, 6, 10, 9];
+
 // (inner slot, partner slot, p(u,v), q(u,v), dp/du, dp/dv, dq/du, dq/dv): the _v face point
 // gets weight p / (p + q), its _u partner q / (p + q).
 /** @type {[number, number, (u: number, v: number) => number, (u: number, v: number) => number, number, number, number, number][]} */

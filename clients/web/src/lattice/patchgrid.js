@@ -8,7 +8,9 @@
 // 180 multiply-adds over the 20-point basis; the corner terms (zero on regular sub-patches,
 // where f_u == f_v) add 36 multiply-adds from a per-n table.
 
-/** Forward-difference states in u of the net's four rows, per coordinate (see bezierRows). */
+import { INNER_SLOTS } from "./gregory.js";
+
+/** Forward-difference states in u of the net's four rows, per coordinate (see evaluatePatchGrid). */
 const _net = new Float64Array(84);
 /** f_u - f_v at the four corners (12). */
 const _twist = new Float64Array(12);
@@ -30,9 +32,6 @@ export function twistTable(basis, S) {
   }
   return table;
 }
-
-/** Inner slots (1,1), (2,1), (2,2), (1,2) whose f_u partners are slots 16..19. */
-const INNER_SLOTS = [5, 6, 10, 9];
 
 /**
  * Positions and unit normals du x dv of sub-patch p's home samples (those whose homeAt row is

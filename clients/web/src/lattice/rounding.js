@@ -10,6 +10,7 @@
 // leaving v in f (0..H-1); cut half-edge r (increasing order) adds boundary points H + 2r (near
 // its source) and H + 2r + 1 (near its target); ghost vertices follow.
 
+import { INNER_SLOTS } from "./gregory.js";
 import { CooBuilder, emptyRows, multiply, selectRows, vstack } from "./sparse.js";
 import { LatticeMeshError, buildTopology } from "./topology.js";
 
@@ -505,9 +506,6 @@ function regularPatches(control, P) {
   }
   return regular;
 }
-
-/** Inner slots (1,1), (2,1), (2,2), (1,2) whose f_u partners are slots 16..19. */
-const INNER_SLOTS = [slot(1, 1), slot(2, 1), slot(2, 2), slot(1, 2)];
 
 /**
  * Largest sum of |f_u - f_v| row coefficients of a regular sub-patch: round-off. The rows sum
