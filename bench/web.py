@@ -170,7 +170,7 @@ async def main() -> int:
     print(
         f"our minified JavaScript: {sizes['own_bytes'] / 1024:.1f} KB "
         f"(gzip -9 {sizes['own_gzip_bytes'] / 1024:.1f} KB) "
-        f"(bundle {sizes['bundle_bytes'] / 1024:.1f} KB incl. three.js controls "
+        f"(bundle {sizes['bundle_bytes'] / 1024:.1f} KB incl. three.js controls and msgpack "
         f"{sizes['vendor_bytes'] / 1024:.1f} KB; bundle gzip -9 "
         f"{len(gzip.compress(bundle, 9)) / 1024:.1f} KB); three.js itself is served apart"
     )

@@ -1,8 +1,8 @@
 """Static routes of the browser client (clients/web) and the Content-Security-Policy.
 
 :func:`add_web_routes` serves the built conference view (``clients/web/dist``, written by
-``npm run build``) at ``/`` and ``/join`` (the link ``lattice token`` prints), and the two
-vendor libraries it imports from ``clients/web/node_modules`` under ``/vendor/``. Every response
+``npm run build``) at ``/`` and ``/join`` (the link ``lattice token`` prints), and three.js,
+which it imports from ``clients/web/node_modules``, under ``/vendor/three``. Every response
 of the application, API and WebSocket included, carries a policy that allows only the server's
 own origin: no inline script, no other host, no framing.
 """
@@ -59,7 +59,6 @@ def add_web_routes(app: web.Application, root: Path = WEB_ROOT) -> None:
     folders = {
         "/app": dist,
         "/vendor/three": root / "node_modules" / "three" / "build",
-        "/vendor/msgpack": root / "node_modules" / "@msgpack" / "msgpack" / "dist.esm",
     }
     for prefix, folder in folders.items():
         if folder.is_dir():

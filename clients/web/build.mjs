@@ -1,7 +1,8 @@
 // Build the conference view into dist/: one minified ES module of our code (plus the three.js
-// controls it uses), the page and its stylesheet. three.js itself and @msgpack/msgpack stay
-// separate files that the server serves from node_modules (/vendor/...), so the page needs no
-// import map (an inline script, which the Content-Security-Policy forbids).
+// controls and @msgpack/msgpack it uses: one request instead of msgpack's fifteen modules),
+// the page and its stylesheet. three.js itself stays a separate file that the server serves
+// from node_modules (/vendor/three), so the page needs no import map (an inline script, which
+// the Content-Security-Policy forbids).
 //
 //   node build.mjs          writes dist/ and dist/build.json (sizes: ours vs. bundled vendor)
 
@@ -18,14 +19,13 @@ const dist = join(root, "dist");
 /** Bare imports served as their own files by the server (session/web.py). */
 const VENDOR = {
   three: "/vendor/three/three.module.js",
-  "@msgpack/msgpack": "/vendor/msgpack/index.mjs",
 };
 
 /** @type {esbuild.Plugin} */
 const vendorUrls = {
   name: "vendor-urls",
   setup(build) {
-    build.onResolve({ filter: /^(three|@msgpack\/msgpack)$/ }, (args) => ({
+    build.onResolve({ filter: /^three$/ }, (args) => ({
       path: VENDOR[/** @type {keyof typeof VENDOR} */ (args.path)],
       external: true,
     }));
@@ -86,5 +86,5 @@ const sizes = {
 await writeFile(join(dist, "build.json"), JSON.stringify(sizes, null, 1) + "\n");
 console.log(
   `dist/app.js ${output.bytes} bytes: our code ${own} (${sizes.own_gzip_bytes} gzipped), ` +
-    `bundled three.js controls ${vendor}`,
+    `bundled three.js controls and @msgpack/msgpack ${vendor}`,
 );

@@ -87,7 +87,6 @@ class App {
     /** @type {ReturnType<Viewer["affordableDetail"]> | null} */
     this.detail = null;
     this.autoPending = false;
-    this.viewer = new Viewer($("view"));
     /** @type {Map<string, Promise<Model>>} */
     this.models = new Map();
     /** @type {Map<string, Entry>} */
@@ -122,6 +121,10 @@ class App {
       status: (status, detail) => this.onStatus(status, detail),
       error: (code, message) => toast(userMessage({ code, message })),
     });
+    // After the socket, so that its handshake (a round trip or two to a remote server, and the
+    // welcome the server then sends) overlaps the WebGL set-up (100-200 ms under software GL).
+    // No socket event reaches the page before this constructor returns.
+    this.viewer = new Viewer($("view"));
     /** Overlays and panels are due at the next frame (set by requestRefresh). */
     this.stale = false;
     this.viewer.onFrame = () => {
