@@ -31,6 +31,7 @@ const IDENTITY = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
 const POINTER_COLORS = [0x4cc9f0, 0xf72585, 0x80ed99, 0xffa62b, 0xb388eb];
 /** Warm re-tessellation of every shown node (a lattice edit) the automatic detail allows. */
 const AUTO_DETAIL_MS = 10;
+const AUTO_RECHECK_MS = 3000;
 const STENCIL_CACHE = 32; // stencils of custom weight sets kept (a few MB at most)
 
 /**
@@ -87,6 +88,8 @@ class App {
     /** @type {ReturnType<Viewer["affordableDetail"]> | null} */
     this.detail = null;
     this.autoPending = false;
+    /** @type {number | undefined} timer of the automatic level of detail's second look */
+    this.autoRecheck = undefined;
     /** @type {Map<string, Promise<Model>>} */
     this.models = new Map();
     /** @type {Map<string, Entry>} */
@@ -537,16 +540,29 @@ class App {
     if (!edit && this.viewer.selected) this.viewer.select(null);
   }
 
-  /** Choose the level of detail once the models being loaded now are in (auto mode only). */
+  /**
+   * Choose the level of detail once the models being loaded now are in (auto mode only), and
+   * look again a few seconds later: the first passes after a load run partly unoptimised, so
+   * the second look may only raise n.
+   */
   requestAutoDetail() {
+    window.clearTimeout(this.autoRecheck);
     if (!this.state.auto || this.autoPending) return;
     this.autoPending = true;
     window.setTimeout(() => {
       this.autoPending = false;
-      if (!this.state.auto || this.viewer.nodes.size === 0) return;
-      this.detail = this.viewer.affordableDetail(AUTO_DETAIL_MS);
-      if (this.detail.n !== this.viewer.n) this.applyTessellation(this.detail.n);
+      this.chooseDetail(false);
+      this.autoRecheck = window.setTimeout(() => this.chooseDetail(true), AUTO_RECHECK_MS);
     }, 50);
+  }
+
+  /** @param {boolean} raiseOnly */
+  chooseDetail(raiseOnly) {
+    if (!this.state.auto || this.viewer.nodes.size === 0) return;
+    const choice = this.viewer.affordableDetail(AUTO_DETAIL_MS);
+    if (raiseOnly && choice.n <= this.viewer.n) return;
+    this.detail = choice;
+    if (choice.n !== this.viewer.n) this.applyTessellation(choice.n);
   }
 
   /** @param {number} n */
