@@ -10,7 +10,7 @@
 
 import { INNER_SLOTS } from "./gregory.js";
 
-/** Forward-difference states in u of the net's four rows, per coordinate (see evaluatePatchGrid). */
+/** Forward-difference states in u of the net's four rows, 7 per row and coordinate. */
 const _net = new Float64Array(84);
 /** f_u - f_v at the four corners (12). */
 const _twist = new Float64Array(12);
