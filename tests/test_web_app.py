@@ -208,7 +208,7 @@ async def test_automatic_detail_picks_the_largest_affordable_n(conference):
     state = await page.evaluate("window.latticeApp.state()")
     info = conference.running.server.model_info(state["nodes"]["mandible"]["model"])
     assert choice["patches"] == info["n_patches"]
-    assert choice["softwareRendering"]  # headless Chromium here rasterises with SwiftShader
+    assert choice["softwareRendering"]  # the tests launch Chromium with --disable-gpu: SwiftShader
 
     def fits(n: int) -> bool:
         return (
