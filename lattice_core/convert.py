@@ -21,9 +21,11 @@ With a ``tolerance`` (wanted symmetric RMS distance relative to the input's boun
 diagonal) the face count is searched: start coarse, predict the next count from the measured
 error (RMS falls about as 1/F on dense references), and stop at the first count that meets it.
 An error-driven second QEM pass then keeps more vertices where the first lattice was worst. With
-a ``hausdorff`` bound as well, the face count keeps growing, each time with collapses steered by
-the worst errors seen so far, until the maximum distance is within it (ridges and process tips
-are where the maximum sits, at 5-8x the RMS).
+a ``hausdorff`` bound as well, the vertices nearest the worst points are sharpened (lower vertex
+weights, :func:`_sharpen_worst`); if that is not enough, the face count keeps growing, each time
+with collapses steered by the worst errors seen so far and the new lattice sharpened again, until
+the maximum distance is within it (ridges and process tips are where the maximum sits, at 5-8x
+the RMS).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from typing import Literal
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
 
 from lattice_core import codec
 from lattice_core.clean import CleanReport, clean_mesh
@@ -82,6 +85,16 @@ EMPHASIS = 0.25
 # mandible, 432 -> 655 faces took the Hausdorff distance from 0.69 % to 0.39 % of the diagonal).
 HAUSDORFF_GROWTH = 1.15
 HAUSDORFF_STEPS = 8
+# With a Hausdorff bound, before (and with) more faces: the vertex nearest the worst point is
+# sharpened one step down SHARPEN_LADDER (its vertex weight; the surface then passes closer to
+# it) and the lattice refitted, kept when the Hausdorff distance falls. On the vertebra's 0.1 %
+# lattice (257 vertices), four sharpened vertices took it from 0.72 % to 0.48 % of the diagonal
+# for 20 bytes; more faces needed 1.9x the vertices for 0.43 %. Weight 0 (a corner) was worse.
+SHARPEN_LADDER = {1.0: 0.5, 0.5: 0.25}
+SHARPEN_TRIALS = 12
+SHARPEN_REJECTS = 3  # consecutive rejected trials end the search
+SHARPEN_ITERATIONS = 4
+SHARPEN_CANDIDATES = 400  # worst points whose nearest vertices may be tried
 # RMS relative to the diagonal times the face count, typical of the dense references
 # (fit-feasibility.md); only seeds the search.
 RMS_TIMES_FACES = 0.35
@@ -100,7 +113,8 @@ class ConversionReport:
 
     ``rms``/``hausdorff`` are in input units, ``rel_*`` relative to the input's bounding-box
     diagonal. ``tries`` lists (triangle faces before quad merging, relative RMS) of the face
-    counts the tolerance search fitted. ``bytes`` is the encoded ``.lat`` size. ``reached``
+    counts the tolerance search fitted. ``creases`` counts edges of weight 0, ``sharpened``
+    vertices of weight below 1. ``bytes`` is the encoded ``.lat`` size. ``reached``
     is true when the RMS tolerance and the Hausdorff bound (if any) were both met.
     """
 
@@ -108,6 +122,7 @@ class ConversionReport:
     lattice_faces: int
     face_sizes: dict[int, int]
     creases: int
+    sharpened: int
     bytes: int
     position_bits: int
     rms: float
@@ -134,7 +149,7 @@ class ConversionReport:
         sizes = ", ".join(f"{k}-gons {v}" for k, v in sorted(self.face_sizes.items()))
         return (
             f"lattice {self.lattice_vertices} vertices, {self.lattice_faces} faces ({sizes}), "
-            f"{self.creases} crease edges\n"
+            f"{self.creases} crease edges, {self.sharpened} sharpened vertices\n"
             f"{self.bytes} bytes ({self.position_bits}-bit positions)\n"
             f"RMS {self.rel_rms * 100:.4f} % of diagonal ({self.rms:.4g}), "
             f"Hausdorff {self.rel_hausdorff * 100:.4f} % ({self.hausdorff:.4g}), "
@@ -358,6 +373,10 @@ class _Search:
             iterations=self.iterations,
             progress=progress,
         )
+        return self.encoded(n_faces, fitted)
+
+    def encoded(self, n_faces: int, fitted: LatticeMesh) -> _Candidate:
+        """``fitted`` encoded with the fewest bits its error budget allows, decoded, measured."""
         budget = _quantisation_budget(self.tolerance, _fit_rms(fitted, self.dense, self.seed))
         canonical = codec.canonical_order(fitted)
         data, bits, decoded = _encode(canonical, budget, self.dense, self.metadata)
@@ -533,9 +552,11 @@ def convert_with_report(
         keep: ``"all"`` components or the ``"largest"`` (see :func:`clean_mesh`).
         metadata: extra entries for the ``.lat`` metadata map.
         hausdorff: wanted maximum symmetric distance relative to the diagonal (e.g. 4e-3). When
-            the lattice that meets the RMS tolerance exceeds it, the face count grows with
-            collapses steered toward the worst regions until it is met (or the search cap;
-            with ``max_faces`` alone the count is fixed and the bound only reported).
+            the lattice that meets the RMS tolerance exceeds it, the vertices nearest the worst
+            points are sharpened (vertex weights 0.5 or 0.25); if that is not enough, the face
+            count grows with collapses steered toward the worst regions until it is met (or
+            the search cap). With ``max_faces`` alone the count is fixed: only the sharpening
+            applies.
 
     Returns:
         A :class:`ConversionResult`: the decoded mesh (what a ``.lat`` reader gets), its bytes and
@@ -621,6 +642,10 @@ def convert_with_report(
     ):
         best = refined
     if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
+        report("sharpen", 0.0)
+        best = _sharpen_worst(best, search, hausdorff)
+        report("sharpen", 1.0)
+    if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
         best = _tighten_hausdorff(best, history, search, hausdorff, cap, report, tries)
     report("grid", 0.0)
     coarser = best if tolerance is None else _coarsest_grid(best, search, hausdorff)
@@ -641,6 +666,7 @@ def convert_with_report(
         lattice_faces=mesh.n_faces,
         face_sizes={int(k): int(c) for k, c in enumerate(sizes) if c},
         creases=int((mesh.edge_weights == 0).sum()),
+        sharpened=int((mesh.vertex_weights < 1).sum()),
         bytes=len(best.data),
         position_bits=best.bits,
         rms=final.rms,
@@ -709,7 +735,7 @@ def _tighten_hausdorff(
         again = simplify(
             history.vertices, history.faces, n, quadric_mesh=(v, f), importance=importance
         )
-        candidate = search.candidate(again, n)
+        candidate = _sharpen_worst(search.candidate(again, n), search, hausdorff)
         tries.append((n, candidate.distance.rel_rms))
         return candidate
 
@@ -738,6 +764,67 @@ def _tighten_hausdorff(
         failed = n
     report("hausdorff", 1.0)
     return closest
+
+
+def _sharpen_worst(best: _Candidate, search: _Search, hausdorff: float) -> _Candidate:
+    """Sharpen the vertices nearest the worst points while that lowers the Hausdorff distance.
+
+    Smooth surfaces round off process tips and ridge corners, and a least-squares fit cannot
+    pull them out without bulging the neighbourhood. A lower vertex weight shrinks that
+    vertex's V-face, so the surface passes closer to the vertex and the fit can reach the tip
+    locally. Each trial steps one vertex down SHARPEN_LADDER (the nearest to the worst point
+    whose weight was not tried yet), refits and re-encodes; it is kept when the measured
+    Hausdorff distance falls and the RMS stays within the tolerance (without one, within 1.1x
+    the start's). Stops within the bound, after SHARPEN_TRIALS trials or after SHARPEN_REJECTS
+    rejections in a row. A weight costs about two bytes in the ``.lat`` file.
+    """
+    from lattice_core.surface import round_mesh
+
+    dense = search.dense
+    # Without a tolerance (a fixed face count) the RMS may grow by at most 10 %.
+    rms_cap = search.tolerance or 1.1 * best.distance.rel_rms
+    current, tried, rejects = best, set(), 0
+    for _ in range(SHARPEN_TRIALS):
+        if current.distance.rel_hausdorff <= hausdorff or rejects >= SHARPEN_REJECTS:
+            break
+        mesh = current.mesh
+        tess = round_mesh(mesh).tessellate(FIT_TESSELLATION + 1)
+        points = np.vstack([dense.vertices, tess.vertices])
+        errors = np.r_[
+            ClosestPointQuery(tess.vertices, tess.faces)(dense.vertices)[2],
+            dense.query(tess.vertices)[2],
+        ]
+        worst = points[np.argsort(-errors)[:SHARPEN_CANDIDATES]]
+        nearest = cKDTree(mesh.vertices).query(worst)[1]
+        weights = np.array(current.fitted.vertex_weights)
+        vertex = next(
+            (
+                int(k)
+                for k in nearest
+                if float(weights[k]) in SHARPEN_LADDER and (int(k), float(weights[k])) not in tried
+            ),
+            None,
+        )
+        if vertex is None:
+            break
+        tried.add((vertex, float(weights[vertex])))
+        weights[vertex] = SHARPEN_LADDER[float(weights[vertex])]
+        fitted, _ = fit_to_dense(
+            current.fitted.with_weights(vertex_weights=weights),
+            dense,
+            iterations=SHARPEN_ITERATIONS,
+        )
+        trial = search.encoded(current.tri_faces, fitted)
+        if (
+            trial.distance.rel_hausdorff < current.distance.rel_hausdorff
+            and trial.distance.rel_rms <= rms_cap
+        ):
+            # Sharpening one vertex changes which of its neighbours pays off: retry them all.
+            current, rejects = trial, 0
+            tried.clear()
+        else:
+            rejects += 1
+    return current
 
 
 def _coarsest_grid(best: _Candidate, search: _Search, hausdorff: float | None) -> _Candidate:

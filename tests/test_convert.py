@@ -89,6 +89,43 @@ def test_a_hausdorff_bound_spends_faces_at_the_tip(sphere_with_a_tip):
         convert(*sphere_with_a_tip, tolerance=3e-3, hausdorff=1.5)
 
 
+@pytest.fixture(scope="module")
+def sphere_with_a_cone():
+    """A sphere with a cone on top: an apex, which a smooth surface rounds off."""
+    s = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    v = np.asarray(s.vertices)
+    angle = np.arccos(np.clip(v[:, 2] / 10.0, -1, 1))
+    v = v * (1 + 0.5 * np.maximum(0, 1 - angle / 0.5))[:, None]
+    return v, np.asarray(s.faces)
+
+
+@pytest.mark.slow
+def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_cone, monkeypatch):
+    monkeypatch.setattr(convert_module, "HAUSDORFF_STEPS", 0)  # no faces added: weights only
+    first = convert_with_report(*sphere_with_a_cone, tolerance=3e-3, n_samples=10_000)
+    bound = 0.5 * first.report.rel_hausdorff
+
+    def bounded(**limit):
+        return convert_with_report(*sphere_with_a_cone, hausdorff=bound, n_samples=10_000, **limit)
+
+    sharpened = bounded(tolerance=3e-3)
+    # A fixed face count keeps its count and is sharpened all the same.
+    fixed = bounded(max_faces=sharpened.report.tries[0][0])
+    monkeypatch.setattr(convert_module, "SHARPEN_TRIALS", 0)
+    plain = bounded(tolerance=3e-3)
+    assert np.all(plain.mesh.vertex_weights == 1)
+    weights = sharpened.mesh.vertex_weights
+    apex = int(np.argmax(sharpened.mesh.vertices[:, 2]))
+    assert weights[apex] < 1 and set(np.unique(weights)) <= {0.25, 0.5, 1.0}
+    assert sharpened.report.rel_hausdorff < 0.95 * plain.report.rel_hausdorff
+    assert sharpened.report.rel_rms <= 3e-3
+    assert sharpened.mesh.n_faces == plain.mesh.n_faces
+    # The weights travel in the file.
+    assert np.array_equal(codec.decode(sharpened.data).vertex_weights, weights)
+    assert [n for n, _ in fixed.report.tries] == [sharpened.report.tries[0][0]]
+    assert fixed.report.sharpened == (fixed.mesh.vertex_weights < 1).sum() > 0
+
+
 def test_torus_at_a_fixed_face_count(torus):
     mesh = convert(*torus, max_faces=120)
     tri_count = sum(len(f) - 2 for f in mesh.faces)
