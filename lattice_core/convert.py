@@ -95,6 +95,7 @@ SHARPEN_TRIALS = 12
 SHARPEN_REJECTS = 3  # consecutive rejected trials end the search
 SHARPEN_ITERATIONS = 4
 SHARPEN_CANDIDATES = 400  # worst points whose nearest vertices may be tried
+SHARPEN_SAMPLES = 60_000
 # RMS relative to the diagonal times the face count, typical of the dense references
 # (fit-feasibility.md); only seeds the search.
 RMS_TIMES_FACES = 0.35
@@ -773,17 +774,29 @@ def _sharpen_worst(best: _Candidate, search: _Search, hausdorff: float) -> _Cand
     pull them out without bulging the neighbourhood. A lower vertex weight shrinks that
     vertex's V-face, so the surface passes closer to the vertex and the fit can reach the tip
     locally. Each trial steps one vertex down SHARPEN_LADDER (the nearest to the worst point
-    whose weight was not tried yet), refits and re-encodes; it is kept when the measured
-    Hausdorff distance falls and the RMS stays within the tolerance (without one, within 1.1x
+    whose weight was not tried yet), refits and re-encodes; it is kept when the Hausdorff
+    distance falls and the RMS stays within the tolerance (without one, within 1.1x
     the start's). Stops within the bound, after SHARPEN_TRIALS trials or after SHARPEN_REJECTS
     rejections in a row. A weight costs about two bytes in the ``.lat`` file.
+
+    Trials are measured as the report measures (n = 8, SHARPEN_SAMPLES samples per side) but on
+    samples of another seed; the returned candidate carries that measurement.
     """
     from lattice_core.surface import round_mesh
 
     dense = search.dense
+
+    def judged(candidate: _Candidate) -> _Candidate:
+        # Trials are kept on the lowest measurement, so they would fit the samples they are
+        # judged on: judge them at the report's tessellation on samples of their own seed.
+        distance = _measure(
+            candidate.mesh, dense, REPORT_TESSELLATION, SHARPEN_SAMPLES, search.seed + 1
+        )
+        return dataclasses.replace(candidate, distance=distance)
+
+    current, tried, rejects = judged(best), set(), 0
     # Without a tolerance (a fixed face count) the RMS may grow by at most 10 %.
-    rms_cap = search.tolerance or 1.1 * best.distance.rel_rms
-    current, tried, rejects = best, set(), 0
+    rms_cap = search.tolerance or 1.1 * current.distance.rel_rms
     for _ in range(SHARPEN_TRIALS):
         if current.distance.rel_hausdorff <= hausdorff or rejects >= SHARPEN_REJECTS:
             break
@@ -814,7 +827,7 @@ def _sharpen_worst(best: _Candidate, search: _Search, hausdorff: float) -> _Cand
             dense,
             iterations=SHARPEN_ITERATIONS,
         )
-        trial = search.encoded(current.tri_faces, fitted)
+        trial = judged(search.encoded(current.tri_faces, fitted))
         if (
             trial.distance.rel_hausdorff < current.distance.rel_hausdorff
             and trial.distance.rel_rms <= rms_cap
