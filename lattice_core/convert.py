@@ -323,7 +323,8 @@ def _solve_point_to_plane(rows, targets, normals, weights, LtL, mu, lam, X0):
 @dataclass(frozen=True)
 class _Candidate:
     """One encoded lattice: ``fitted`` before quantisation (in the codec's canonical order),
-    ``mesh`` as decoded from ``data``, and its distances as the search measures them."""
+    ``mesh`` as decoded from ``data``, and its distances as the search measures them (once
+    through :func:`_sharpen_worst`, as it judges them)."""
 
     tri_faces: int
     fitted: LatticeMesh
@@ -376,12 +377,19 @@ class _Search:
         )
         return self.encoded(n_faces, fitted)
 
-    def encoded(self, n_faces: int, fitted: LatticeMesh) -> _Candidate:
-        """``fitted`` encoded with the fewest bits its error budget allows, decoded, measured."""
+    def encoded(
+        self,
+        n_faces: int,
+        fitted: LatticeMesh,
+        measure: Callable[[LatticeMesh], SurfaceDistance] | None = None,
+    ) -> _Candidate:
+        """``fitted`` encoded with the fewest bits its error budget allows, decoded, and
+        measured by ``measure`` (default: the search's measurement)."""
         budget = _quantisation_budget(self.tolerance, _fit_rms(fitted, self.dense, self.seed))
         canonical = codec.canonical_order(fitted)
         data, bits, decoded = _encode(canonical, budget, self.dense, self.metadata)
-        return _Candidate(n_faces, canonical, decoded, data, bits, self.measure(decoded))
+        distance = (measure or self.measure)(decoded)
+        return _Candidate(n_faces, canonical, decoded, data, bits, distance)
 
     def measure(self, mesh: LatticeMesh) -> SurfaceDistance:
         return _measure(mesh, self.dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, self.seed)
@@ -723,8 +731,9 @@ def _tighten_hausdorff(
     scaled by the largest importance any lattice tried so far gave each dense vertex (a fresh
     map alone lets a fixed region fall back). The first count within the bound (and the RMS
     tolerance) may overshoot by up to that factor, so one count halfway back (geometrically) is
-    tried too and kept if it is within the bounds and smaller. Without any count within the
-    bound, returns the candidate with the smallest Hausdorff distance.
+    tried too and kept if it is within the bounds and smaller. Every new lattice is sharpened
+    (:func:`_sharpen_worst`) before it is judged. Without any count within the bound, returns
+    the candidate with the smallest Hausdorff distance.
     """
     v, f, tolerance = search.v, search.f, search.tolerance
     importance = np.ones(len(v))
@@ -786,15 +795,13 @@ def _sharpen_worst(best: _Candidate, search: _Search, hausdorff: float) -> _Cand
 
     dense = search.dense
 
-    def judged(candidate: _Candidate) -> _Candidate:
+    def judge(mesh: LatticeMesh) -> SurfaceDistance:
         # Trials are kept on the lowest measurement, so they would fit the samples they are
         # judged on: judge them at the report's tessellation on samples of their own seed.
-        distance = _measure(
-            candidate.mesh, dense, REPORT_TESSELLATION, SHARPEN_SAMPLES, search.seed + 1
-        )
-        return dataclasses.replace(candidate, distance=distance)
+        return _measure(mesh, dense, REPORT_TESSELLATION, SHARPEN_SAMPLES, search.seed + 1)
 
-    current, tried, rejects = judged(best), set(), 0
+    current = dataclasses.replace(best, distance=judge(best.mesh))
+    tried, rejects = set(), 0
     # Without a tolerance (a fixed face count) the RMS may grow by at most 10 %.
     rms_cap = search.tolerance or 1.1 * current.distance.rel_rms
     for _ in range(SHARPEN_TRIALS):
@@ -827,7 +834,7 @@ def _sharpen_worst(best: _Candidate, search: _Search, hausdorff: float) -> _Cand
             dense,
             iterations=SHARPEN_ITERATIONS,
         )
-        trial = judged(search.encoded(current.tri_faces, fitted))
+        trial = search.encoded(current.tri_faces, fitted, judge)
         if (
             trial.distance.rel_hausdorff < current.distance.rel_hausdorff
             and trial.distance.rel_rms <= rms_cap
