@@ -2,8 +2,8 @@
 
 Cignoni, Rocchini and Scopigno, "Metro: measuring error on simplified surfaces" (1998): sample
 each surface uniformly by area, find the exact closest point on the other surface for every
-sample, and summarise both one-sided distance sets. Closest points come from VTK's static cell
-locator (through pyvista), which returns exact point-to-triangle distances.
+sample, and summarise both one-sided distance sets. Closest points are exact point-to-triangle
+feet (``lattice_core.closest``).
 
 The symmetric figures combine the two directions: RMS and mean pool both sample sets (each side
 gets the same number of samples, so each direction weighs half); the Hausdorff distance is the
@@ -138,18 +138,8 @@ def sample_surface(
     return points, tri, bary
 
 
-def to_polydata(vertices: np.ndarray, faces: np.ndarray):
-    """A pyvista triangle PolyData (for the cell locator)."""
-    import pyvista as pv  # deferred: importing VTK costs a second, most callers never need it
-
-    cells = np.empty((len(faces), 4), dtype=np.int64)
-    cells[:, 0] = 3
-    cells[:, 1:] = faces
-    return pv.PolyData(np.asarray(vertices, dtype=np.float64), cells.ravel())
-
-
 class ClosestPointQuery:
-    """Exact closest points on a fixed triangle mesh (one locator built, many queries).
+    """Exact closest points on a fixed triangle mesh (its search trees built once, many queries).
 
     Args:
         vertices, faces: the target triangle mesh.
@@ -157,7 +147,9 @@ class ClosestPointQuery:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         self.vertices, self.faces = check_triangles(vertices, faces, "target mesh")
-        self._polydata = to_polydata(self.vertices, self.faces)
+        from lattice_core.closest import TriangleClosestPoints  # compiled; numba loads on use
+
+        self._closest = TriangleClosestPoints(self.vertices, self.faces)
 
     def __call__(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Closest surface point of each query point.
@@ -168,10 +160,9 @@ class ClosestPointQuery:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if len(points) == 0:
             return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros(0)
-        cells, closest = self._polydata.find_closest_cell(points, return_closest_point=True)
-        closest = np.asarray(closest, dtype=np.float64).reshape(-1, 3)
-        cells = np.asarray(cells, dtype=np.int64).reshape(-1)
-        return closest, cells, np.linalg.norm(closest - points, axis=1)
+        if not np.isfinite(points).all():
+            raise LatticeMeshError("query points must be finite")
+        return self._closest(points)
 
 
 def _one_sided(samples: np.ndarray, extra: np.ndarray, target: ClosestPointQuery):

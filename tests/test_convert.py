@@ -90,23 +90,27 @@ def test_a_hausdorff_bound_spends_faces_at_the_tip(sphere_with_a_tip):
 
 
 @pytest.fixture(scope="module")
-def sphere_with_a_cone():
-    """A sphere with a cone on top: an apex, which a smooth surface rounds off."""
+def sphere_with_a_spike():
+    """A sphere with a spike on top: an apex, which a smooth surface rounds off.
+
+    The spike's profile is quadratic, so it meets the sphere without a crease and the worst
+    points are at the tip. (A straight cone also has a concave rim, and which of the two is
+    worst then depends on the QEM lattice.)"""
     s = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
     v = np.asarray(s.vertices)
     angle = np.arccos(np.clip(v[:, 2] / 10.0, -1, 1))
-    v = v * (1 + 0.5 * np.maximum(0, 1 - angle / 0.5))[:, None]
+    v = v * (1 + 0.5 * np.maximum(0, 1 - angle / 0.5) ** 2)[:, None]
     return v, np.asarray(s.faces)
 
 
 @pytest.mark.slow
-def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_cone, monkeypatch):
+def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, monkeypatch):
     monkeypatch.setattr(convert_module, "HAUSDORFF_STEPS", 0)  # no faces added: weights only
-    first = convert_with_report(*sphere_with_a_cone, tolerance=3e-3, n_samples=10_000)
+    first = convert_with_report(*sphere_with_a_spike, tolerance=3e-3, n_samples=10_000)
     bound = 0.5 * first.report.rel_hausdorff
 
     def bounded(**limit):
-        return convert_with_report(*sphere_with_a_cone, hausdorff=bound, n_samples=10_000, **limit)
+        return convert_with_report(*sphere_with_a_spike, hausdorff=bound, n_samples=10_000, **limit)
 
     sharpened = bounded(tolerance=3e-3)
     # A fixed face count keeps its count and is sharpened all the same.
