@@ -15,7 +15,7 @@ export VTK_DEFAULT_OPENGL_WINDOW ?= vtkEGLRenderWindow
 # uv on PATH, else the one installed into the venv (after the pip fallback below).
 UV = $(shell command -v uv 2>/dev/null || echo $(VENV)/bin/uv)
 
-.PHONY: test demo lint format bench venv install web
+.PHONY: test demo lint format bench venv install web lock
 
 test: install web lint
 	$(PY) -m pytest $(PYTEST_ARGS)
@@ -51,10 +51,18 @@ $(PY):
 
 install: $(VENV)/.installed
 
-# Re-installs only when the project metadata changes.
-$(VENV)/.installed: pyproject.toml | $(PY)
-	$(UV) pip install --python $(PY) -e '.[test]'
+# Re-installs only when the project metadata or the locked versions change.
+$(VENV)/.installed: pyproject.toml requirements.lock | $(PY)
+	$(UV) pip install --python $(PY) -c requirements.lock -e '.[test]'
 	@touch $@
+
+# Re-resolve the newest versions pyproject.toml allows and lock them (then run make test).
+lock: | $(PY)
+	$(UV) pip install --python $(PY) --upgrade -e '.[test]'
+	@{ sed -n '1,2p' requirements.lock; \
+	   $(UV) pip freeze --python $(PY) --exclude-editable | grep -v -E '^(pip|setuptools|uv)=='; \
+	 } > requirements.lock.new && mv requirements.lock.new requirements.lock
+	@touch $(VENV)/.installed
 
 # The web client is optional: built only when clients/web/package.json exists.
 web:
