@@ -111,7 +111,7 @@ def _bench_mesh(path: Path, n_samples: int) -> dict:
             np.array(v), np.array(f, dtype=np.int64), target_reduction=reduction
         )
         points += _draco_points(qv, qf, ref, query, f"qem{int(reduction * 100)}+draco", n_samples)
-    points += [_lattice_point(v, f, tol, None, n_samples) for tol in TOLERANCES]
+    points += [_lattice_point(path.name, v, f, tol, None, n_samples) for tol in TOLERANCES]
     # At every budget where the cheapest Lattice entry within it misses the best Draco-based
     # entry's Hausdorff distance, the conversion is asked for both bounds (which can cost less
     # than the tighter tolerance that happens to meet both).
@@ -119,7 +119,7 @@ def _bench_mesh(path: Path, n_samples: int) -> dict:
         anchor = best_at(points, budget)
         cheapest = best_at(points, budget, lattice=True)
         if anchor and cheapest and cheapest["hausdorff"] > anchor["hausdorff"]:
-            points.append(_lattice_point(v, f, budget, anchor["hausdorff"], n_samples))
+            points.append(_lattice_point(path.name, v, f, budget, anchor["hausdorff"], n_samples))
     print(
         f"[bench] {path.name} done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True
     )
@@ -131,11 +131,20 @@ def _bench_mesh(path: Path, n_samples: int) -> dict:
     }
 
 
-def _lattice_point(v, f, tolerance: float, hausdorff: float | None, n_samples: int) -> dict:
+def _lattice_point(
+    name: str, v, f, tolerance: float, hausdorff: float | None, n_samples: int
+) -> dict:
     r = convert_with_report(
         v, f, tolerance=tolerance, hausdorff=hausdorff, n_samples=n_samples
     ).report
     bound = "" if hausdorff is None else f"+H{hausdorff * 100:.3f}%"
+    # A mesh's conversions take up to twenty minutes together: say each one.
+    print(
+        f"[bench] {name}: lattice tol {tolerance:g}{bound}: {r.bytes} B, RMS "
+        f"{r.rel_rms * 100:.4f} %, H {r.rel_hausdorff * 100:.4f} %, {r.seconds:.0f} s",
+        file=sys.stderr,
+        flush=True,
+    )
     return {
         "method": "lattice",
         "setting": f"tol{tolerance:g}{bound}",
