@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 import re
-import secrets
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.mesh import LatticeMesh
 from lattice_core.topology import LatticeMeshError
 
@@ -119,8 +119,8 @@ def write_triangles(tri_mesh: TriangleMeshLike, path: str | os.PathLike) -> Path
 
     Format by extension (:data:`TRIANGLE_EXTENSIONS`): ``.ply`` binary little endian (float32
     positions and normals), ``.obj`` (with ``vn`` when normals are given), ``.stl`` binary
-    (facet normals from the geometry), ``.off``. The file is written to a temporary name and
-    renamed, so a failure never leaves a partial file behind.
+    (facet normals from the geometry), ``.off``. Written with
+    :func:`~lattice_core.atomic.atomic_write`, so a failure never leaves a partial file behind.
 
     Raises:
         MeshFileError for an unknown extension or invalid arrays (shape, NaN, index range);
@@ -132,17 +132,7 @@ def write_triangles(tri_mesh: TriangleMeshLike, path: str | os.PathLike) -> Path
         known = ", ".join(sorted(_WRITERS))
         raise MeshFileError(path, f"cannot write {path.suffix!r} files; expected {known}")
     vertices, faces, normals = _check_triangles(tri_mesh, path)
-    # A fresh name next to the target (same file system, so the rename is atomic); opened with
-    # open() rather than mkstemp so the file gets the usual umask permissions.
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "xb") as fh:
-            writer(fh, vertices, faces, normals)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda fh: writer(fh, vertices, faces, normals))
 
 
 # -- helpers shared by the text readers ---------------------------------------------------------

@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from lattice_core.atomic import atomic_write
 from replay.format import Recording, RecordingError
 from replay.player import Player, transport_position, verify
 from session.scene import Playback
@@ -72,16 +71,7 @@ def _store_recording(path: Path, data: bytes) -> None:
     if path.exists():
         return  # content-addressed: the same bytes are there already
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, data)
 
 
 def _check(data: bytes) -> Recording:

@@ -34,6 +34,7 @@ from typing import Any, BinaryIO
 
 import msgpack
 
+from lattice_core.atomic import atomic_write
 from replay.format import Recording, RecordingError
 from replay.recorder import Recorder, RecordingSummary
 from session.scene import Annotation, ChatMessage, Scene
@@ -197,15 +198,9 @@ def obfuscate(recording: Recording, fh: BinaryIO, *, key: bytes | None = None) -
 def obfuscate_file(
     source: str | Path, out: str | Path, *, key: bytes | None = None
 ) -> tuple[RecordingSummary, Recording]:
-    """Obfuscate the file ``source`` into ``out`` (written whole, then renamed into place).
+    """Obfuscate the file ``source`` into ``out`` (written atomically).
     Returns the summary and the parsed source (its ``damage`` tells what was left out)."""
     recording = Recording.read(source)
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.part")
-    try:
-        with tmp.open("wb") as fh:
-            summary = obfuscate(recording, fh, key=key)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return summary, recording
+    summaries: list[RecordingSummary] = []
+    atomic_write(out, lambda fh: summaries.append(obfuscate(recording, fh, key=key)))
+    return summaries[0], recording

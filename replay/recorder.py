@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import io
 import math
-import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +27,7 @@ from typing import Any, BinaryIO
 
 import msgpack
 
+from lattice_core.atomic import atomic_write
 from replay.format import Header, RecordingError, RecordingWriter
 from session.ops import OpRejected
 from session.scene import EMPTY_SCENE, Scene, apply, scene_from_wire
@@ -273,25 +274,22 @@ async def export_data_dir(
     leaves nothing behind at ``out``.
     """
     store, models = _data_dir_store(data_dir)
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.part")
+    # The store is read asynchronously while the file is written, and atomic_write takes a
+    # synchronous writer: the recording is built in memory (as open_replay holds it) first.
+    buffer = io.BytesIO()
     try:
-        with tmp.open("wb") as fh:
-            summary = await export_store(
-                store,
-                session,
-                fh,
-                models,
-                keyframe_ops=keyframe_ops,
-                keyframe_seconds=keyframe_seconds,
-            )
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, out)
-        return summary
+        summary = await export_store(
+            store,
+            session,
+            buffer,
+            models,
+            keyframe_ops=keyframe_ops,
+            keyframe_seconds=keyframe_seconds,
+        )
     finally:
-        tmp.unlink(missing_ok=True)
         await store.close()
+    atomic_write(out, buffer.getbuffer())
+    return summary
 
 
 # -- live ---------------------------------------------------------------------------------------

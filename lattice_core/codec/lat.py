@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.codec import geometry
 from lattice_core.codec.connectivity import DecoderIO, EncoderIO, traverse
 from lattice_core.codec.errors import (
@@ -530,17 +530,7 @@ def _edge_lookup(topology: Topology, pairs: np.ndarray) -> np.ndarray:
 
 def save(mesh: LatticeMesh, path: str | os.PathLike, **options) -> Path:
     """Encode ``mesh`` (options as :func:`encode`) and write it to ``path`` atomically."""
-    path = Path(path)
-    data = encode(mesh, **options)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, encode(mesh, **options))
 
 
 def load_lat(path: str | os.PathLike) -> LatticeMesh:

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from lattice_core.atomic import atomic_write
 from lattice_core.volume.data import VolumeError
 
 
@@ -189,7 +190,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
             )
         except ValueError as exc:
             return _fail(f"conversion failed: {exc}")
-        args.output.write_bytes(result.data)
+        atomic_write(args.output, result.data)
         times["convert"] = time.perf_counter() - t1
         out["output"] = str(args.output)
         out["bytes"] = len(result.data)

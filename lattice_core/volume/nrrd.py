@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.volume.data import Volume, VolumeError
 
 _TYPES = {
@@ -160,11 +161,12 @@ def write_nrrd(
     if detached:
         data_path = path.with_suffix(".raw.gz" if encoding == "gzip" else ".raw")
         lines.append(f"data file: {data_path.name}")
-        path.write_text("\n".join(lines) + "\n", encoding="ascii")
-        data_path.write_bytes(payload)
+        # The data first, so that a header on disk never names a missing or partial data file.
+        atomic_write(data_path, payload)
+        atomic_write(path, ("\n".join(lines) + "\n").encode("ascii"))
         written.append(data_path)
     else:
-        path.write_bytes(("\n".join(lines) + "\n\n").encode("ascii") + payload)
+        atomic_write(path, ("\n".join(lines) + "\n\n").encode("ascii") + payload)
     return written
 
 

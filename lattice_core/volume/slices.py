@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.volume.contours import parse_axis
 from lattice_core.volume.data import Volume, VolumeError
 
@@ -162,7 +163,8 @@ def write_slice_png(image: SliceImage, path: str | Path, volume: Volume) -> tupl
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise VolumeError(f"{path}: slice images are written as .png")
-    Image.fromarray(np.ascontiguousarray(image.pixels)).save(path, format="PNG")
+    picture = Image.fromarray(np.ascontiguousarray(image.pixels))
+    atomic_write(path, lambda fh: picture.save(fh, format="PNG"))
     sidecar = path.with_suffix(".json")
-    sidecar.write_text(json.dumps(image.sidecar(path.name, volume), indent=2) + "\n")
+    atomic_write(sidecar, (json.dumps(image.sidecar(path.name, volume), indent=2) + "\n").encode())
     return path, sidecar

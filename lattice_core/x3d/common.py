@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
 from typing import Any
 
 LATTICE_EXTENSIONS = (".wrl", ".x3d", ".x3dv")
@@ -34,14 +31,3 @@ def numbers(values, per_group: int = 0, separator: str = ", ") -> str:
     return separator.join(
         " ".join(words[i : i + per_group]) for i in range(0, len(words), per_group)
     )
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

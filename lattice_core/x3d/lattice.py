@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.io import MeshFileError
 from lattice_core.mesh import LatticeMesh
 from lattice_core.topology import LatticeMeshError
@@ -21,7 +22,6 @@ from lattice_core.x3d.common import (
     PROTO_FIELDS,
     PROTO_NAME,
     numbers,
-    write_atomic,
 )
 from lattice_core.x3d.parse import ClassicParser, Node, Scene, parse_xml
 
@@ -58,7 +58,7 @@ def export_lattice(
     text = (
         _lattice_xml(mesh, fields) if suffix == ".x3d" else _lattice_classic(mesh, fields, suffix)
     )
-    write_atomic(path, text.encode("utf-8"))
+    atomic_write(path, text.encode("utf-8"))
     return path
 
 

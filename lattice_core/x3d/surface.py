@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.io import MeshFileError, TriangleMeshLike
-from lattice_core.x3d.common import COLOR, SURFACE_EXTENSIONS, UNIT_TO_METRES, numbers, write_atomic
+from lattice_core.x3d.common import COLOR, SURFACE_EXTENSIONS, UNIT_TO_METRES, numbers
 
 # -- tessellated surfaces ----------------------------------------------------------------------
 
@@ -47,7 +48,7 @@ def export_surface(
         data = _glb(vertices, normals, faces, UNIT_TO_METRES[units])
     else:
         data = _triangle_set_xml(vertices, normals, faces).encode("utf-8")
-    write_atomic(path, data)
+    atomic_write(path, data)
     return path
 
 
