@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.errors import LatticeMeshError
 from lattice_core.mesh import LatticeMesh
-from lattice_core.topology import LatticeMeshError
 
 COMMANDS: list[tuple[str, str, str]] = [
     ("info", "print statistics of a mesh file", "lattice_core.cli:add_info"),
@@ -134,7 +134,7 @@ def _histogram(values: np.ndarray) -> dict[str, int]:
 
 
 def _run_info(args: argparse.Namespace) -> int:
-    from lattice_core.io import load
+    from lattice_core.files import load
 
     info = mesh_info(load(args.input))
     if args.json:
@@ -192,7 +192,8 @@ def add_tessellate(parser: argparse.ArgumentParser) -> None:
 
 def _run_tessellate(args: argparse.Namespace) -> int:
     from lattice_core import round_mesh
-    from lattice_core.io import TRIANGLE_EXTENSIONS, MeshFileError, load, write_triangles
+    from lattice_core.files import load
+    from lattice_core.io import TRIANGLE_EXTENSIONS, MeshFileError, write_triangles
 
     # Checked before the (possibly long) rounding so a typo fails at once.
     if args.output.suffix.lower() not in TRIANGLE_EXTENSIONS:

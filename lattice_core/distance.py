@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lattice_core.topology import LatticeMeshError
+from lattice_core.errors import LatticeMeshError
 
 DEFAULT_SAMPLES = 60_000
 

@@ -29,27 +29,16 @@ from typing import Protocol
 import numpy as np
 
 from lattice_core.atomic import atomic_write
+from lattice_core.errors import LatticeMeshError, MeshFileError
 from lattice_core.mesh import LatticeMesh
-from lattice_core.topology import LatticeMeshError
 
 __all__ = [
     "MESH_EXTENSIONS",
     "TRIANGLE_EXTENSIONS",
     "MeshFileError",
-    "load",
     "read_mesh",
     "write_triangles",
 ]
-
-
-class MeshFileError(LatticeMeshError):
-    """A mesh file cannot be read or written; the message names the file, where and what."""
-
-    def __init__(self, path: str | os.PathLike, message: str, line: int | None = None) -> None:
-        self.path = str(path)
-        self.line = line
-        where = f"{self.path}:{line}" if line is not None else self.path
-        super().__init__(f"{where}: {message}")
 
 
 class TriangleMeshLike(Protocol):
@@ -89,29 +78,6 @@ def read_mesh(path: str | os.PathLike, *, fix_orientation: bool = False) -> Latt
         raise
     except LatticeMeshError as exc:
         raise MeshFileError(path, str(exc)) from exc
-
-
-def load(path: str | os.PathLike) -> LatticeMesh:
-    """Load a LatticeMesh: ``.lat`` files (weights included) via :mod:`lattice_core.codec`,
-    X3D/VRML (``.x3d``, ``.x3dv``, ``.wrl``, weights included) via :mod:`lattice_core.x3d`,
-    anything else via :func:`read_mesh`.
-
-    Raises:
-        whatever the codec raises for a bad ``.lat`` file, MeshFileError for a bad X3D/VRML
-        file; otherwise as :func:`read_mesh`.
-    """
-    path = Path(path)
-    suffix = path.suffix.lower()
-    # Imported here so the file readers work without the codec and X3D modules (and imports).
-    if suffix == ".lat":
-        from lattice_core import codec
-
-        return codec.decode(path.read_bytes())
-    from lattice_core.x3d import LATTICE_EXTENSIONS, import_lattice
-
-    if suffix in LATTICE_EXTENSIONS:
-        return import_lattice(path)
-    return read_mesh(path)
 
 
 def write_triangles(tri_mesh: TriangleMeshLike, path: str | os.PathLike) -> Path:

@@ -22,9 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-
-class LatticeMeshError(ValueError):
-    """A Lattice mesh (or its input) is invalid; the message names the element at fault."""
+from lattice_core.errors import LatticeMeshError
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:

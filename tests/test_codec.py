@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from lattice_core import LatticeMesh, codec
 from lattice_core.codec import CodecError
 from lattice_core.codec.rangecoder import PROB_INIT, RangeDecoder, RangeEncoder, UIntModel
-from lattice_core.io import load
+from lattice_core.files import load
 from tests import shapes
 
 GOLDEN = Path(__file__).resolve().parent / "golden" / "v1"

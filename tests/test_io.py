@@ -14,7 +14,8 @@ import trimesh
 
 from lattice_core import LatticeMesh, LatticeMeshError
 from lattice_core.demo import demo_model
-from lattice_core.io import MESH_EXTENSIONS, MeshFileError, load, read_mesh, write_triangles
+from lattice_core.files import load
+from lattice_core.io import MESH_EXTENSIONS, MeshFileError, read_mesh, write_triangles
 
 # -- small polygon writers (independent of the code under test) -------------------------------
 

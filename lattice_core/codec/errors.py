@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from lattice_core.topology import LatticeMeshError
+from lattice_core.errors import LatticeMeshError
 
 #: Hard limits a decoder enforces before allocating anything (docs/format.md, "Limits").
 MAX_VERTICES = 2_000_000

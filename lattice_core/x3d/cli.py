@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lattice_core.io import MeshFileError
+from lattice_core.errors import MeshFileError
 from lattice_core.x3d.common import DEFAULT_TESSELLATION, LATTICE_EXTENSIONS, SURFACE_EXTENSIONS
 from lattice_core.x3d.lattice import export_lattice, import_lattice
 from lattice_core.x3d.surface import export_surface
@@ -36,7 +36,8 @@ def add_export(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> int:
-    from lattice_core.io import TRIANGLE_EXTENSIONS, load, write_triangles
+    from lattice_core.files import load
+    from lattice_core.io import TRIANGLE_EXTENSIONS, write_triangles
 
     out: Path = args.output
     suffix = out.suffix.lower()

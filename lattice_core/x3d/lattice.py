@@ -11,9 +11,8 @@ from typing import Any
 import numpy as np
 
 from lattice_core.atomic import atomic_write
-from lattice_core.io import MeshFileError
+from lattice_core.errors import LatticeMeshError, MeshFileError
 from lattice_core.mesh import LatticeMesh
-from lattice_core.topology import LatticeMeshError
 from lattice_core.x3d.common import (
     COLOR,
     DEFAULT_TESSELLATION,

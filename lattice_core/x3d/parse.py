@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 from xml.parsers import expat
 
-from lattice_core.io import MeshFileError
+from lattice_core.errors import MeshFileError
 
 
 @dataclass(eq=False)

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from lattice_core.atomic import atomic_write
-from lattice_core.io import MeshFileError, TriangleMeshLike
+from lattice_core.errors import MeshFileError
+from lattice_core.io import TriangleMeshLike
 from lattice_core.x3d.common import COLOR, SURFACE_EXTENSIONS, UNIT_TO_METRES, numbers
 
 # -- tessellated surfaces ----------------------------------------------------------------------
