@@ -30,6 +30,7 @@ FRAME_INTERVAL = 1.0 / 30.0
 
 
 def add_view(parser: argparse.ArgumentParser) -> None:
+    """show a live session in a pyvista window"""
     parser.add_argument("url", help="join link (http://HOST:PORT/join#token=...) or server URL")
     parser.add_argument("--token", help="join token, if the URL has none")
     parser.add_argument("--screenshot", metavar="PNG", help="render once offscreen and exit")

@@ -1,95 +1,27 @@
-"""The ``lattice`` command line.
+"""lattice_core's own ``lattice`` subcommands: ``info``, ``tessellate``, ``demo`` and
+``convert`` (the mesh converter's arguments live in :mod:`lattice_core.convert`).
 
-Subcommands are registered in :data:`COMMANDS` as ``(name, help, "module:function")``. Only the
-chosen command's module is imported, so ``lattice info`` never loads the session server. The
-function receives its argparse sub-parser, adds its arguments and sets ``func`` through
-``parser.set_defaults(func=handler)``; ``handler(args)`` returns the exit code. To add a
-command, append one line to :data:`COMMANDS`.
-
-Errors in input (LatticeMeshError, including file errors, and OSError) print
-``lattice: error: <message>`` to stderr and exit with status 2, with no traceback.
+They are registered in pyproject.toml's ``lattice.commands`` entry points and dispatched by
+:mod:`lattice_cli`; ``reconstruct``/``slices`` (:mod:`lattice_core.volume.cli`) and ``export``
+(:mod:`lattice_core.x3d.cli`) are registered there too. Each ``add_*`` function's docstring is
+the command's help.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
-import sys
-from collections.abc import Callable, Sequence
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
 
-from lattice_core.errors import LatticeMeshError
 from lattice_core.mesh import LatticeMesh
-
-COMMANDS: list[tuple[str, str, str]] = [
-    ("info", "print statistics of a mesh file", "lattice_core.cli:add_info"),
-    ("tessellate", "round a mesh and write its triangles", "lattice_core.cli:add_tessellate"),
-    ("demo", "round and render the built-in demo model", "lattice_core.cli:add_demo"),
-    ("reconstruct", "CT/MR volume -> Lattice mesh", "lattice_core.volume.cli:add_reconstruct"),
-    ("slices", "volume slice -> PNG with its placement", "lattice_core.volume.cli:add_slices"),
-    ("convert", "convert a dense triangle mesh to a .lat file", "lattice_core.convert:add_parser"),
-    ("export", "write X3D/VRML or a tessellated surface", "lattice_core.x3d:add_export"),
-    ("serve", "run the session server", "session.cli:add_serve"),
-    ("token", "print a join link for a session", "session.cli:add_token"),
-    ("view", "show a live session in a pyvista window", "clients.viewer:add_view"),
-    ("record", "export a session to a .lrec recording", "replay.cli:add_record"),
-    ("replay", "describe a .lrec recording or serve it live", "replay.cli:add_replay"),
-    ("obfuscate", "replace a recording's texts, keep its structure", "replay.cli:add_obfuscate"),
-    ("bots", "run scripted bot clients against a server (load test)", "clients.bots.cli:add_bots"),
-]
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the ``lattice`` command line; returns the process exit status."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = _build_parser(argv[0] if argv else None)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (LatticeMeshError, OSError) as exc:
-        print(f"{parser.prog}: error: {_describe(exc)}", file=sys.stderr)
-        return 2
-
-
-def _describe(exc: BaseException) -> str:
-    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
-        return f"{exc.filename}: {exc.strerror}"
-    return str(exc)
-
-
-def _build_parser(command: str | None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="lattice", description="Lattice meshes: inspect, round, tessellate, share."
-    )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, help_text, target in COMMANDS:
-        command_parser = sub.add_parser(name, help=help_text, description=help_text)
-        if name == command:
-            _resolve(target)(command_parser)
-    return parser
-
-
-def _resolve(target: str) -> Callable[[argparse.ArgumentParser], None]:
-    module_name, _, function = target.partition(":")
-    return getattr(importlib.import_module(module_name), function)
-
-
-def _version() -> str:
-    try:
-        return version("lattice-session")
-    except PackageNotFoundError:
-        return "unknown"
-
 
 # -- info ---------------------------------------------------------------------------------------
 
 
 def add_info(parser: argparse.ArgumentParser) -> None:
+    """print statistics of a mesh file"""
     parser.add_argument("input", metavar="INPUT", help="mesh file (.lat, .obj, .off, .ply, ...)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=_run_info)
@@ -182,6 +114,7 @@ def _positive_int(text: str) -> int:
 
 
 def add_tessellate(parser: argparse.ArgumentParser) -> None:
+    """round a mesh and write its triangles"""
     parser.add_argument("input", metavar="INPUT", help="mesh file (.lat, .obj, .off, .ply, ...)")
     parser.add_argument("-n", type=_positive_int, default=8, help="segments per patch edge")
     parser.add_argument(
@@ -210,6 +143,7 @@ def _run_tessellate(args: argparse.Namespace) -> int:
 
 
 def add_demo(parser: argparse.ArgumentParser) -> None:
+    """round and render the built-in demo model"""
     parser.add_argument("--out-dir", default="out/demo", type=Path, help="where to write files")
     parser.set_defaults(func=_run_demo)
 
@@ -221,5 +155,11 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+# -- convert ------------------------------------------------------------------------------------
+
+
+def add_convert(parser: argparse.ArgumentParser) -> None:
+    """convert a dense triangle mesh to a .lat file"""
+    from lattice_core.convert import add_parser
+
+    add_parser(parser)

@@ -1,5 +1,5 @@
 """``lattice record``, ``lattice replay`` and ``lattice obfuscate`` (registered in
-lattice_core/cli.py's COMMANDS).
+pyproject.toml's ``lattice.commands`` entry points).
 
     lattice record --data DIR --session S -o talk.lrec [--follow [--from-head]]
     lattice replay talk.lrec --info [--verify] [--json]
@@ -81,6 +81,7 @@ def _print_summary(out: Path | str, summary: RecordingSummary) -> None:
 
 
 def add_record(parser: argparse.ArgumentParser) -> None:
+    """export a session to a .lrec recording"""
     parser.add_argument("--data", required=True, help="the server's data dir (running or not)")
     parser.add_argument("--session", required=True, help="session id to record")
     parser.add_argument("-o", "--output", required=True, type=Path, help="the .lrec file")
@@ -147,6 +148,7 @@ async def _follow(args: argparse.Namespace, options: dict) -> RecordingSummary:
 
 
 def add_replay(parser: argparse.ArgumentParser) -> None:
+    """describe a .lrec recording or serve it live"""
     parser.add_argument("input", type=Path, help="a .lrec recording")
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--info", action="store_true", help="describe the recording")
@@ -342,6 +344,7 @@ async def _serve(args: argparse.Namespace) -> int:
 
 
 def add_obfuscate(parser: argparse.ArgumentParser) -> None:
+    """replace a recording's texts, keep its structure"""
     parser.add_argument("input", type=Path, help="the .lrec recording")
     parser.add_argument("-o", "--output", required=True, type=Path, help="the obfuscated copy")
     parser.add_argument(

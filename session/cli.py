@@ -1,4 +1,5 @@
-"""``lattice serve`` and ``lattice token`` (registered in lattice_core/cli.py's COMMANDS)."""
+"""``lattice serve`` and ``lattice token`` (registered in pyproject.toml's ``lattice.commands``
+entry points)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ DEFAULT_DATA = "lattice-data"
 
 
 def add_serve(parser: argparse.ArgumentParser) -> None:
+    """run the session server"""
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8765, help="TCP port; 0 picks a free one")
     parser.add_argument("--data", default=DEFAULT_DATA, help=f"data dir (default ./{DEFAULT_DATA})")
@@ -96,6 +98,7 @@ async def _serve(args: argparse.Namespace) -> int:
 
 
 def add_token(parser: argparse.ArgumentParser) -> None:
+    """print a join link for a session"""
     parser.add_argument("--data", required=True, help="the server's data dir (holds secret.key)")
     parser.add_argument("--session", help="session id; created if it does not exist")
     parser.add_argument("--role", default="viewer", choices=ROLES, help="default viewer")

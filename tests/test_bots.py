@@ -379,7 +379,7 @@ def threaded_server(tmp_path):
 
 
 def test_cli_json_plot_and_exit_codes(threaded_server, tmp_path, capsys):
-    from lattice_core.cli import main
+    from lattice_cli import main
 
     running = threaded_server
     png = tmp_path / "out" / "bots.png"
@@ -405,7 +405,7 @@ def test_cli_json_plot_and_exit_codes(threaded_server, tmp_path, capsys):
 
 
 def test_cli_mints_tokens_over_http_with_an_admin_token(threaded_server, capsys):
-    from lattice_core.cli import main
+    from lattice_cli import main
     from session.auth import ADMIN_SESSION
 
     running = threaded_server

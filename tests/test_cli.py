@@ -12,8 +12,8 @@ import pytest
 import trimesh
 from PIL import Image
 
+from lattice_cli import build_parser, commands, main
 from lattice_core import LatticeMesh
-from lattice_core.cli import COMMANDS, main
 from lattice_core.demo import demo_model
 from lattice_core.io import read_mesh
 
@@ -138,21 +138,87 @@ def test_tessellate_rejects_bad_level(jaw_obj, capsys, n):
     assert "argument -n" in capsys.readouterr().err
 
 
-def test_only_the_chosen_command_is_imported(jaw_obj):
-    """Registered commands are resolved lazily: `info` must not import the demo module."""
+#: Every command and its one-line help, as ``lattice --help`` listed them when the table lived
+#: in lattice_core/cli.py: a command that is not registered, or whose help drifts, fails here.
+HELP = {
+    "info": "print statistics of a mesh file",
+    "tessellate": "round a mesh and write its triangles",
+    "demo": "round and render the built-in demo model",
+    "reconstruct": "CT/MR volume -> Lattice mesh",
+    "slices": "volume slice -> PNG with its placement",
+    "convert": "convert a dense triangle mesh to a .lat file",
+    "export": "write X3D/VRML or a tessellated surface",
+    "serve": "run the session server",
+    "token": "print a join link for a session",
+    "view": "show a live session in a pyvista window",
+    "record": "export a session to a .lrec recording",
+    "replay": "describe a .lrec recording or serve it live",
+    "obfuscate": "replace a recording's texts, keep its structure",
+    "bots": "run scripted bot clients against a server (load test)",
+}
+
+
+def _lattice(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "lattice_cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_help_lists_every_command_with_its_help():
+    result = _lattice("--help")
+    assert result.returncode == 0, result.stderr
+    listed = {}
+    lines = result.stdout.splitlines()
+    for i, line in enumerate(lines):
+        words = line.split(maxsplit=1)
+        if line.startswith("    ") and not line.startswith("     ") and words[0] in HELP:
+            # argparse puts the help of a long name on the next line
+            listed[words[0]] = words[1] if len(words) > 1 else lines[i + 1].strip()
+    assert listed == HELP
+    assert set(commands()) == set(HELP)
+
+
+@pytest.mark.parametrize("name", sorted(HELP))
+def test_each_command_has_working_help(name, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([name, "--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: lattice {name} ")
+    # reconstruct and slices set a longer description of their own
+    assert HELP[name] in " ".join(out.split()) or name in ("reconstruct", "slices")
+
+
+@pytest.mark.parametrize(
+    ("name", "foreign"),
+    [
+        ("info", ("session", "clients", "replay", "lattice_core.demo", "lattice_core.convert")),
+        ("serve", ("clients", "replay")),
+        ("record", ("clients",)),
+    ],
+)
+def test_a_command_imports_only_its_own_package(name, foreign):
+    """Commands are resolved lazily: building ``lattice info``'s parser imports no other
+    package's module (nor lattice_core's converter or demo)."""
     code = (
-        "import sys; from lattice_core.cli import main; "
-        f"rc = main(['info', {str(jaw_obj)!r}, '--json']); "
-        "sys.exit(rc or ('lattice_core.demo' in sys.modules) * 7)"
+        f"import sys; from lattice_cli import build_parser; build_parser({name!r}); "
+        "print(' '.join(sys.modules))"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    assert {name for name, _, _ in COMMANDS} >= {"info", "tessellate", "demo"}
+    assert [m for m in result.stdout.split() if m.split(".")[0] in foreign or m in foreign] == []
+
+
+def test_an_unknown_command_lists_the_commands(capsys):
+    with pytest.raises(SystemExit) as info:
+        build_parser("frobnicate").parse_args(["frobnicate"])
+    assert info.value.code == 2
+    assert "invalid choice: 'frobnicate'" in capsys.readouterr().err
 
 
 def test_module_entry_point_reports_errors_without_traceback(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "lattice_core.cli", "info", str(tmp_path / "nope.off")],
+        [sys.executable, "-m", "lattice_cli", "info", str(tmp_path / "nope.off")],
         capture_output=True,
         text=True,
     )

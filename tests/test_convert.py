@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from lattice_core import LatticeMesh, LatticeMeshError, codec
-from lattice_core.cli import main
+from lattice_cli import main
 from lattice_core.convert import convert, convert_with_report, read_dense
 from lattice_core.features import merge_quads, sharp_edges
 from tests.test_simplify import genus_two

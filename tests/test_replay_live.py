@@ -196,7 +196,7 @@ async def test_lattice_replay_serve(tmp_path, lrec):
     proc = await asyncio.create_subprocess_exec(
         sys.executable,
         "-m",
-        "lattice_core.cli",
+        "lattice_cli",
         "replay",
         str(path),
         "--serve",

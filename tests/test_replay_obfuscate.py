@@ -11,7 +11,7 @@ import zlib
 import numpy as np
 import pytest
 
-from lattice_core.cli import main
+from lattice_cli import main
 from replay.format import Recording
 from replay.obfuscate import Scrambler, obfuscate, obfuscate_lat
 from replay.player import Player, verify

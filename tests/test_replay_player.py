@@ -273,7 +273,7 @@ def test_session_client_needs_a_url_or_a_player(recording):
 
 
 def test_screenshot_of_a_recording(tmp_path, capsys):
-    from lattice_core.cli import main
+    from lattice_cli import main
 
     path = tmp_path / "talk.lrec"
     path.write_bytes(asyncio.run(synthetic_recording(30, 10.0, seed=5)))

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from clients.client import SessionClient
-from lattice_core.cli import main
+from lattice_cli import main
 from replay.format import Recording
 from replay.player import Player, verify
 from replay.recorder import Recorder, export_data_dir, record_live_data_dir

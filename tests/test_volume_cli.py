@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from lattice_core.cli import main
+from lattice_cli import main
 from lattice_core.io import read_mesh
 from lattice_core.volume import head_phantom
 from lattice_core.volume.phantom import SKIN_LEVEL

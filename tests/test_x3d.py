@@ -14,7 +14,7 @@ import trimesh
 
 import lattice_core
 from lattice_core import LatticeMesh, codec, round_mesh
-from lattice_core.cli import main as cli_main
+from lattice_cli import main as cli_main
 from lattice_core.io import MeshFileError
 from lattice_core.x3d import export_lattice, export_surface, import_lattice
 from tests import shapes

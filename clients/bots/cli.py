@@ -1,5 +1,5 @@
 """``lattice bots``: run scripted bot clients against a session server (registered in
-lattice_core/cli.py's COMMANDS).
+pyproject.toml's ``lattice.commands`` entry points).
 
     lattice bots URL --data DIR --scenario NAME --clients N [--sessions M] --duration S
                      [--json] [--plot out.png] [--token T]
@@ -41,6 +41,7 @@ _OPTION_FLAGS = (
 
 
 def add_bots(parser: argparse.ArgumentParser) -> None:
+    """run scripted bot clients against a server (load test)"""
     parser.add_argument("url", metavar="URL", help="server base URL, e.g. http://127.0.0.1:8765")
     auth = parser.add_mutually_exclusive_group(required=True)
     auth.add_argument("--data", type=Path, help="the server's data dir (mints tokens locally)")

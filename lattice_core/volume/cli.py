@@ -1,4 +1,5 @@
-"""``lattice reconstruct`` and ``lattice slices``: registered in :data:`lattice_core.cli.COMMANDS`.
+"""``lattice reconstruct`` and ``lattice slices`` (registered in pyproject.toml's
+``lattice.commands`` entry points).
 
 Each ``add_*`` function receives its argparse sub-parser. Volume and reconstruction errors print
 ``lattice: error: <message>`` on stderr and exit with status 2; progress goes to stderr.
@@ -90,6 +91,7 @@ def _read(args: argparse.Namespace, progress):
 
 
 def add_reconstruct(parser: argparse.ArgumentParser) -> None:
+    """CT/MR volume -> Lattice mesh"""
     parser.description = (
         "Segment a structure of a CT/MR volume, build its closed surface in the volume's world "
         "millimetres and convert it to a Lattice mesh (.lat)."
@@ -224,6 +226,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
 
 
 def add_slices(parser: argparse.ArgumentParser) -> None:
+    """volume slice -> PNG with its placement"""
     parser.description = (
         "Write one slice of a volume as a PNG with a window, and beside it a .json with the "
         "slice's placement in world (model) millimetres."

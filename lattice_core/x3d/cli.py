@@ -14,7 +14,7 @@ from lattice_core.x3d.surface import export_surface
 
 
 def add_export(parser: argparse.ArgumentParser) -> None:
-    """``lattice export IN -o OUT [-n N]`` (registered in lattice_core.cli.COMMANDS)."""
+    """write X3D/VRML or a tessellated surface"""
     parser.add_argument(
         "input", metavar="INPUT", help="Lattice mesh (.lat, .x3d, .x3dv, .wrl, .obj, ...)"
     )
