@@ -64,8 +64,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from clients.bots import RunConfig, options_for, run  # noqa: E402
+from clients.bots.part import raise_fd_limit  # noqa: E402
 from clients.bots.plot import plot_runs  # noqa: E402
-from clients.bots.runner import raise_fd_limit  # noqa: E402
 
 SERVER_CORE, BOT_CORE = 0, 1
 

@@ -29,8 +29,9 @@ from clients.bots.metrics import (
     process_cpu_seconds,
     process_page_faults,
 )
-from clients.bots.runner import DataDirMinter, LocalBarrier, converge
+from clients.bots.part import LocalBarrier, converge
 from clients.bots.throttle import ThrottledProxy
+from clients.bots.tokens import DataDirMinter
 from session.protocol import Limits
 from session.server import ServerConfig, start_server
 
@@ -324,7 +325,7 @@ def test_config_rejects_bad_arguments(tmp_path):
 
 def test_report_fails_loudly_on_divergence():
     from clients.bots.report import build_report
-    from clients.bots.runner import _Watch
+    from clients.bots.watch import Watch
 
     cfg = RunConfig(
         url="http://127.0.0.1:1", scenario="conference", clients=2, duration=1.0, token="x.y"
@@ -346,7 +347,7 @@ def test_report_fails_loudly_on_divergence():
         "offline": [],
         "timeline": {"lag_max_ms": [], "gc_pauses": []},
     }
-    report = build_report(cfg, Recorder(), [part], None, _Watch(None, CpuSampler([])), None, 1.0)
+    report = build_report(cfg, Recorder(), [part], None, Watch(None, CpuSampler([])), None, 1.0)
     assert report["converged"] is False and report["passed"] is False
     assert any("diverged ['b0001']" in f for f in report["failures"])
     assert any("1 gaps" in f for f in report["failures"])

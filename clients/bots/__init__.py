@@ -6,9 +6,11 @@ bot's scene hash equals the server's and returns the report and histograms
 (:mod:`clients.bots.metrics`).
 """
 
-from clients.bots.bot import Bot, Options, SessionRun, options_for
+from clients.bots.bot import Bot, SessionRun
+from clients.bots.config import RunConfig, RunError
 from clients.bots.metrics import CLOCK, Histogram, Recorder
-from clients.bots.runner import RunConfig, RunError, RunOutcome, run
+from clients.bots.options import Options, options_for
+from clients.bots.runner import RunOutcome, run
 from clients.bots.scenarios import SCENARIOS
 
 __all__ = [

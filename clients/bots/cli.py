@@ -19,8 +19,9 @@ import json
 import sys
 from pathlib import Path
 
-from clients.bots.bot import options_for
-from clients.bots.runner import TARGETS, RunConfig, RunError, run
+from clients.bots.config import TARGETS, RunConfig, RunError
+from clients.bots.options import options_for
+from clients.bots.runner import run
 from clients.bots.scenarios import SCENARIOS
 
 _OPTION_FLAGS = (

@@ -8,7 +8,8 @@ from typing import TYPE_CHECKING, Any
 from clients.bots.metrics import CLIENT_TOTALS, Histogram, Recorder
 
 if TYPE_CHECKING:
-    from clients.bots.runner import RunConfig, _Watch
+    from clients.bots.config import RunConfig
+    from clients.bots.watch import Watch
 
 HEADLINE = ("fanout", "op_fanout", "ack", "join", "resume", "loop_lag")
 
@@ -18,7 +19,7 @@ def build_report(
     metrics: Recorder,
     results: list[dict],
     stats: dict | None,
-    watch: _Watch,
+    watch: Watch,
     server_pid: int | None,
     wall: float,
 ) -> dict:
@@ -132,7 +133,7 @@ def build_report(
     return report
 
 
-def _cpu_timeline(watch: _Watch) -> list[list]:
+def _cpu_timeline(watch: Watch) -> list[list]:
     """[[s into the load phase, CPU % of one core, minor faults, major faults], ...] of the bot
     processes, one per sampling interval (faults None when unknown). A saturated interval with
     an unchanged load points at the host or the kernel (e.g. page reclaim), not the server."""

@@ -389,12 +389,6 @@ async def abuse(run: SessionRun) -> None:
 #: Shortest time the abuse scenario's ``@probing`` phase stays open (s).
 MIN_PROBING_S = 0.5
 
-# Option defaults that differ per scenario (the slow reader needs a stream it cannot keep up
-# with); an explicit option always wins.
-SCENARIO_DEFAULTS: dict[str, dict] = {
-    "slow-reader": {"sculptors": 1, "sculpt_hz": 20.0, "phase_warmup": 2.0}
-}
-
 SCENARIOS: dict[str, Scenario] = {
     "conference": conference,
     "join-storm": join_storm,
