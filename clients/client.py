@@ -1,7 +1,9 @@
 """SessionClient: an asyncio client of the session server with a local mirror of the scene.
 
-The mirror is built with the same :func:`session.scene.apply` as the server, from the snapshot
-and the ordered op stream, so ``client.scene_hash()`` equals the server's at the same seq. The
+This module is the connection: hello, resume, reconnects, heartbeat, sending ops and waiting for
+their acks. The mirror (:mod:`clients.mirror`) is built with the same :func:`session.scene.apply`
+as the server, from the snapshot and the ordered op stream, so ``client.scene_hash()`` equals
+the server's at the same seq; models and tessellations are cached by :mod:`clients.models`. The
 client is not optimistic: its own ops show up in the mirror when the server streams them back,
 which happens before their ack (``await client.submit(op)`` returns with the op applied).
 
@@ -10,19 +12,20 @@ Reconnects are automatic, with full-jitter exponential backoff (``uniform(0, min
 its original client seq, which the server applies exactly once.
 
 Frames are handled in the socket's data callback, not by a task woken per frame
-(:class:`_DirectFrames`), and the liveness check costs nothing per frame: after
-:data:`HEARTBEAT` s without a frame the client pings the server, and it reconnects when nothing
-arrives within half that again.
+(:class:`~clients.direct_frames.DirectFrames`), and the liveness check costs nothing per
+frame: after :data:`HEARTBEAT` s without a frame the client pings the server, and it reconnects
+when nothing arrives within half that again. Unacked ops wait in :mod:`clients.outbox`.
 
-Models are fetched once per sha256 over HTTP and tessellated locally at the client's level of
-detail ``n`` (``lattice_core.round_mesh(mesh).tessellate(n)``), cached per (model, n) and per
-node for lattice edits; changing ``n`` re-tessellates without downloading anything.
+What the server tells a client about itself comes with ``welcome``: its limits, the close codes
+after which a client must not reconnect (:attr:`SessionClient.fatal_close_codes`; before the
+first welcome, :data:`FATAL_BEFORE_WELCOME`) and the permission table
+(:attr:`SessionClient.permissions`).
 
-``SessionClient.from_player(player)`` is the same mirror without a transport: a
-:class:`replay.player.Player` feeds it (its ops as ``op`` events, its jumps as ``snapshot``
-events), models come from the recording, and :meth:`SessionClient.server_now` is the recorded
-session's time at the player's position, so code written for a live session (the viewer, bots
-that only watch) runs unchanged on a recording. It cannot send ops.
+``SessionClient(feed=...)`` is the same mirror without a transport: a :class:`~clients.mirror.Feed`
+(a replay player, through :func:`replay.mirror.client_for`) sends its ops as ``op`` events and its
+jumps as ``snapshot`` events, models come from the feed, and :meth:`SessionClient.server_now` is
+the feed's time, so code written for a live session (the viewer, bots that only watch) runs
+unchanged on a recording. It cannot send ops.
 """
 
 from __future__ import annotations
@@ -38,35 +41,59 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit, urlunsplit
 
 import aiohttp
-import numpy as np
 
+from clients.direct_frames import DirectFrames
+from clients.mirror import Feed, SceneMirror
+from clients.models import ModelCache
+from clients.outbox import MAX_IN_FLIGHT, Outbox, WouldBlock
 from session.clock import Clock, MonotonicClock
 from session.ops import OpRejected, validate
 from session.protocol import (
     CLOSE_FORBIDDEN,
     CLOSE_GOING_AWAY,
     CLOSE_NO_SESSION,
+    CLOSE_NORMAL,
     CLOSE_PROTOCOL,
+    CLOSE_TOO_BIG,
     CLOSE_UNAUTHORIZED,
     PROTOCOL_VERSION,
     FrameError,
     decode_server_frame,
     encode_frame,
 )
-from session.scene import EMPTY_SCENE, Node, Scene, apply, scene_from_wire, scene_hash
+from session.scene import Scene, scene_from_wire, scene_hash
 
 if TYPE_CHECKING:
     from clients.shared_scenes import SharedScenes
-    from replay.player import Player
+    from lattice_core.mesh import LatticeMesh
+    from lattice_core.surface import TriangleMesh
+
+__all__ = [
+    "ClientRejected",
+    "ClientStatistics",
+    "SessionClient",
+    "WouldBlock",
+    "parse_link",
+]
 
 log = logging.getLogger("lattice.client")
 
-MAX_IN_FLIGHT = 512  # unacked ops; below the server's dedup window of 1024
 # Seconds without a frame from the server before the client pings it (see _check_alive).
 HEARTBEAT = 20.0
-FATAL_CLOSE_CODES = frozenset(
-    {CLOSE_UNAUTHORIZED, CLOSE_PROTOCOL, CLOSE_FORBIDDEN, CLOSE_NO_SESSION}
+#: Close codes after which the client does not reconnect, until a welcome tells it the
+#: server's own list (``fatal_close_codes``): a connection refused at hello has no welcome.
+FATAL_BEFORE_WELCOME = frozenset(
+    {
+        CLOSE_NORMAL,
+        CLOSE_TOO_BIG,
+        CLOSE_UNAUTHORIZED,
+        CLOSE_PROTOCOL,
+        CLOSE_FORBIDDEN,
+        CLOSE_NO_SESSION,
+    }
 )
+#: The code this client closes with to simulate a network failure (:meth:`drop_connection`).
+CLOSE_DROPPED = 4999
 EVENTS = ("op", "snapshot", "ephemeral", "error", "state")
 _END = (
     aiohttp.WSMsgType.CLOSE,
@@ -84,10 +111,6 @@ class ClientRejected(Exception):
         self.code = code
         self.message = message
         self.close_code = close_code
-
-
-class WouldBlock(Exception):
-    """A ``_nowait`` call could not complete without waiting."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,7 +137,7 @@ class ClientStatistics:
     tessellations: int
     clock_offset: float
     best_rtt: float | None
-    direct_delivery: bool  # frames are handled in the socket's data callback (_DirectFrames)
+    direct_delivery: bool  # frames are handled in the socket's data callback (DirectFrames)
 
 
 def parse_link(link: str) -> tuple[str, str | None]:
@@ -140,9 +163,10 @@ class SessionClient:
 
     Args:
         url: server base URL (``http://127.0.0.1:8765``), ws URL, or a join link (its token is
-            used when ``token`` is None). None only with ``player``.
+            used when ``token`` is None). None only with ``feed``.
         token: join token, or a callable returning a fresh one for each (re)connect.
-        player: mirror this replay player instead of a server (see :meth:`from_player`).
+        feed: mirror this local feed instead of a server (a replay player: see
+            :func:`replay.mirror.client_for`); the client then cannot send ops.
         client_id: exactly-once identity of this client's op stream (random by default).
         clock: time source for backoff and clock sync (injectable for tests).
         n: tessellation level of detail.
@@ -158,7 +182,7 @@ class SessionClient:
         url: str | None = None,
         token: str | Callable[[], str] | None = None,
         *,
-        player: Player | None = None,
+        feed: Feed | None = None,
         client_id: str | None = None,
         clock: Clock | None = None,
         n: int = 8,
@@ -168,17 +192,16 @@ class SessionClient:
         rng: random.Random | None = None,
         shared: SharedScenes | None = None,
     ) -> None:
-        self._player = player
-        self._shared = shared
+        self.feed = feed
         self._attached = False
-        if player is not None:
+        if feed is not None:
             if url is not None or token is not None:
-                raise ValueError("give a url (and token) or a player, not both")
+                raise ValueError("give a url (and token) or a feed, not both")
             self.base_url = self.ws_url = ""
             self._token: str | Callable[[], str] = ""
         else:
             if url is None:
-                raise ValueError("url is required (or player=)")
+                raise ValueError("url is required (or feed=)")
             base, link_token = parse_link(url)
             token = token if token is not None else link_token
             if token is None:
@@ -193,21 +216,21 @@ class SessionClient:
         self.backoff_base = backoff_base
         self.backoff_cap = backoff_cap
         self.rng = rng or random.Random()
-        self.scene: Scene = EMPTY_SCENE
-        self.seq = 0
+        self.mirror = SceneMirror(self._took_op, self._replaced, shared)
         self.epoch: int | None = None
         self.session: str | None = None
         self.participant: str | None = None
         self.role: str | None = None
         self.error: ClientRejected | None = None
         self.presence: dict[tuple[str, str, str | None], dict] = {}
+        self.fatal_close_codes = FATAL_BEFORE_WELCOME
+        #: The server's permission table from the last welcome (see docs/protocol.md), or None.
+        self.permissions: dict | None = None
         self._ws: aiohttp.ClientWebSocketResponse | None = None
         self._http: aiohttp.ClientSession | None = None
         self._task: asyncio.Task | None = None
         self._closing = False
-        self._next_cseq = 1
-        self._pending: dict[int, tuple[dict, asyncio.Future]] = {}
-        self._outcomes: dict[int, int | OpRejected | None] = {}  # newest outcomes by cseq
+        self.outbox = Outbox()
         self._head_target = 0
         self._awaiting_snapshot = False
         self._synced = asyncio.Event()
@@ -217,47 +240,38 @@ class SessionClient:
         self._welcomed = False
         self._heartbeat: asyncio.TimerHandle | None = None
         self._background: set[asyncio.Task] = set()
-        self._direct: _DirectFrames | None = None
+        self._direct: DirectFrames | None = None
         self._ping_id = 0
         self._pings: dict[int, asyncio.Future] = {}
         self.clock_offset = 0.0
         self.best_rtt: float | None = None
-        self._models: dict[str, Any] = {}
-        self._model_locks: dict[str, asyncio.Lock] = {}
-        self._base_tess: dict[tuple[str, int], Any] = {}
-        self._node_tess: dict[str, tuple] = {}
+        self.models = ModelCache(self._fetch_model)
         self._stats = dict.fromkeys(
             (
-                "ops_applied",
-                "snapshots",
                 "acked",
                 "rejected",
                 "reconnects",
                 "resumes",
-                "gaps",
-                "divergences",
                 "frames_in",
                 "bytes_in",
                 "eph_received",
-                "models_downloaded",
-                "tessellations",
             ),
             0,
         )
 
-    @classmethod
-    def from_player(cls, player: Player, *, n: int = 8) -> SessionClient:
-        """A client without a server whose mirror follows ``player`` (a
-        :class:`replay.player.Player`): :meth:`connect` attaches it, and from then on every op
-        the player applies arrives as an ``op`` event and every jump (seek, step back) as a
-        ``snapshot`` event. Models come from the recording; :meth:`server_now` is the recorded
-        time at the player's position; :meth:`send` raises OpRejected("forbidden")."""
-        return cls(player=player, n=n, reconnect=False)
+    @property
+    def scene(self) -> Scene:
+        """The mirrored scene (immutable; replaced as ops arrive)."""
+        return self.mirror.scene
+
+    @scene.setter
+    def scene(self, scene: Scene) -> None:
+        self.mirror.scene = scene
 
     @property
-    def player(self) -> Player | None:
-        """The replay player this client mirrors (None for a live session)."""
-        return self._player
+    def seq(self) -> int:
+        """The seq of the last op in the mirror."""
+        return self.mirror.seq
 
     # -- events -----------------------------------------------------------------------------------
     def on(self, event: str, callback: Callable[..., Any]) -> None:
@@ -289,8 +303,8 @@ class SessionClient:
         Raises ClientRejected if the server refuses the token or the session, TimeoutError if
         not synced within ``timeout`` seconds (the client keeps trying in the background).
         """
-        if self._player is not None:
-            self._attach_player()
+        if self.feed is not None:
+            self._attach_feed()
             return
         if self._task is None:
             self._http = aiohttp.ClientSession()
@@ -300,8 +314,8 @@ class SessionClient:
     async def close(self) -> None:
         """Say bye and stop; unacked ops fail with OpRejected("closed")."""
         self._closing = True
-        if self._player is not None:
-            self._detach_player()
+        if self.feed is not None:
+            self._detach_feed()
         ws = self._ws
         if ws is not None and not ws.closed:
             with contextlib.suppress(ConnectionError, RuntimeError, aiohttp.ClientError):
@@ -313,52 +327,41 @@ class SessionClient:
                 await self._task
         if self._http is not None:
             await self._http.close()
-        self._fail_pending(OpRejected("closed", "the client was closed before the ack"))
+        self.outbox.fail_all(OpRejected("closed", "the client was closed before the ack"))
 
     async def drop_connection(self) -> None:
         """Cut the socket without a bye (as a network failure would); the client resumes."""
         ws = self._ws
         if ws is not None:
-            await ws.close(code=4999, message=b"dropped by client")
+            await ws.close(code=CLOSE_DROPPED, message=b"dropped by client")
 
     @property
     def connected(self) -> bool:
-        if self._player is not None:
+        if self.feed is not None:
             return self._attached
         return self._ws is not None and not self._ws.closed
 
-    def _attach_player(self) -> None:
-        player = self._player
-        assert player is not None
+    def _attach_feed(self) -> None:
+        feed = self.feed
+        assert feed is not None
         if self._attached:
             return
-        self.session = player.recording.header.session
+        self.session = feed.session
         self.role = "viewer"
         self.epoch = 0
         self._attached = True
-        player.on("op", self._took_op)
-        player.on("seek", self._player_jumped)
-        self._replace_mirror(player.scene, player.seq)
+        scene, seq = feed.attach(self.mirror.took, self.mirror.replace)
+        self.mirror.replace(scene, seq)
         self._emit("state", True)
 
-    def _detach_player(self) -> None:
-        player = self._player
-        if player is None or not self._attached:
+    def _detach_feed(self) -> None:
+        feed = self.feed
+        if feed is None or not self._attached:
             return
-        player.off("op", self._took_op)
-        player.off("seek", self._player_jumped)
+        feed.detach()
         self._attached = False
         self._synced.clear()
         self._emit("state", False)
-
-    def _player_jumped(self, scene: Scene, seq: int) -> None:
-        self._replace_mirror(scene, seq)
-
-    def _fail_pending(self, exc: Exception) -> None:
-        for _, future in self._pending.values():
-            if not future.done():
-                _fail(future, exc)
-        self._pending.clear()
 
     def _current_token(self) -> str:
         return self._token() if callable(self._token) else self._token
@@ -372,13 +375,13 @@ class SessionClient:
                 log.debug("connection failed: %s", exc)
                 welcomed = False
             if self.error is not None:
-                self._fail_pending(OpRejected(self.error.code, self.error.message))
+                self.outbox.fail_all(OpRejected(self.error.code, self.error.message))
                 self._synced.set()  # wake waiters so they see the error
                 return
             if self._closing:
                 return
             if not self.reconnect:
-                self._fail_pending(OpRejected("disconnected", "the connection was lost"))
+                self.outbox.fail_all(OpRejected("disconnected", "the connection was lost"))
                 return
             attempt = 0 if welcomed else attempt + 1
             delay = self.rng.uniform(0.0, min(self.backoff_cap, self.backoff_base * 2**attempt))
@@ -395,7 +398,7 @@ class SessionClient:
             self._synced.clear()
             self._welcomed = False
             # Before hello, while nothing can be queued; it delivers once the loop below starts.
-            direct = self._direct = _DirectFrames.install(ws, self._took_frame)
+            direct = self._direct = DirectFrames.install(ws, self._took_frame)
             resume = None if self.epoch is None else [self.epoch, self.seq]
             hello = {
                 "t": "hello",
@@ -405,8 +408,7 @@ class SessionClient:
                 "resume": resume,
             }
             await ws.send_bytes(encode_frame(hello))
-            for cseq in sorted(self._pending):
-                op, _ = self._pending[cseq]
+            for cseq, op in self.outbox.unacked():
                 await ws.send_bytes(encode_frame({"t": "op", "cseq": cseq, "op": op}))
             self._emit("state", True)
             frames = self._stats["frames_in"]
@@ -437,7 +439,7 @@ class SessionClient:
                 self._emit("state", False)
             welcomed = self._welcomed
             code = code or ws.close_code
-        if code in FATAL_CLOSE_CODES and not self._closing:
+        if code in self.fatal_close_codes and not self._closing:
             err_code, message = self._last_error or ("closed", f"closed with code {code}")
             self.error = ClientRejected(err_code, message, code)
         return welcomed
@@ -504,34 +506,22 @@ class SessionClient:
                 self.epoch = epoch
             self._head_target = frame["head"]
             self.clock_offset = frame["server_time"] - self.clock.now()
+            self._take_server_tables(frame)
             self._check_synced()
         elif kind == "snapshot":
             self.epoch = frame["epoch"]
             self._awaiting_snapshot = False
-            scene = scene_from_wire(frame["scene"])
-            if self._shared is not None:
-                scene = self._shared.intern(scene, frame["seq"])
-            self._replace_mirror(scene, frame["seq"])
+            self.mirror.replace(scene_from_wire(frame["scene"]), frame["seq"], from_wire=True)
         elif kind == "ack":
-            cseq = frame["cseq"]
-            entry = self._pending.pop(cseq, None)
-            seq = frame.get("seq")
-            self._remember(cseq, seq)
-            if entry is not None and not entry[1].done():
-                entry[1].set_result(seq)
+            self.outbox.acked(frame["cseq"], frame.get("seq"))
             self._stats["acked"] += 1
             self._changed.set()
         elif kind == "error":
             code, message = frame.get("code", "error"), frame.get("message", "")
             self._last_error = (code, message)
             cseq = frame.get("cseq")
-            entry = self._pending.pop(cseq, None) if isinstance(cseq, int) else None
-            if entry is not None:
+            if isinstance(cseq, int) and self.outbox.rejected(cseq, OpRejected(code, message)):
                 self._stats["rejected"] += 1
-                error = OpRejected(code, message)
-                self._remember(cseq, error)
-                if not entry[1].done():
-                    _fail(entry[1], error)
             self._emit("error", code, message, frame)
             self._changed.set()
         elif kind == "pong":
@@ -539,51 +529,40 @@ class SessionClient:
             if future is not None and not future.done():
                 future.set_result((frame.get("ct"), frame["st"], self.clock.now()))
 
-    def _remember(self, cseq: int, outcome: int | OpRejected | None) -> None:
-        self._outcomes[cseq] = outcome
-        if len(self._outcomes) > 4 * MAX_IN_FLIGHT:  # keep the newest outcomes only
-            for old in list(self._outcomes)[: 2 * MAX_IN_FLIGHT]:
-                del self._outcomes[old]
+    def _take_server_tables(self, welcome: dict) -> None:
+        """What the welcome says about the server: the close codes that end reconnecting and
+        the permission table. A malformed value is ignored (logged): the previous one stays."""
+        codes = welcome.get("fatal_close_codes")
+        if codes is not None:
+            if isinstance(codes, list) and all(type(c) is int for c in codes):
+                self.fatal_close_codes = frozenset(codes)
+            else:
+                log.warning("welcome: fatal_close_codes=%r is not a list of ints", codes)
+        permissions = welcome.get("permissions")
+        if permissions is not None:
+            if isinstance(permissions, dict):
+                self.permissions = permissions
+            else:
+                log.warning("welcome: permissions=%r is not a map", permissions)
 
     def _apply_ops(self, records: list[dict]) -> None:
-        for record in records:
-            seq = record["seq"]
-            if seq <= self.seq:
-                continue  # already in the mirror (e.g. overlap after a resync)
-            if seq != self.seq + 1:
-                # A gap means a lost frame: never guess, ask for a fresh snapshot.
-                self._stats["gaps"] += 1
-                self._request_resync()
-                return
-            try:
-                shared = self._shared
-                scene = (apply if shared is None else shared.apply)(self.scene, record)
-            except OpRejected as exc:
-                # The server applied this record, so the mirror has diverged from it: never
-                # keep a diverged mirror (nor die), count it and take a fresh snapshot.
-                log.warning("record %d does not apply to the mirror (%s); resyncing", seq, exc)
-                self._stats["divergences"] += 1
-                self._request_resync()
-                return
-            self._took_op(record, scene)
+        if not self.mirror.apply_records(records):
+            # A gap means a lost frame, a record that does not apply a diverged mirror: never
+            # guess (nor die), ask for a fresh snapshot.
+            self._request_resync()
+            return
         self._check_synced()
 
     def _took_op(self, record: dict, scene: Scene) -> None:
         """The mirror moved to ``scene``, the scene after ``record``."""
-        self.scene = scene
-        self.seq = record["seq"]
-        self._stats["ops_applied"] += 1
         if record["type"].startswith("lattice.") or record["type"] == "node.remove":
-            self._node_tess.pop(record["node"], None)
+            self.models.forget(record["node"])
         self._emit("op", record, scene)
         self._changed.set()
 
-    def _replace_mirror(self, scene: Scene, seq: int) -> None:
-        """The mirror is replaced by ``scene`` at ``seq`` (a snapshot, or a replay's jump)."""
-        self.scene = scene
-        self.seq = seq
-        self._stats["snapshots"] += 1
-        self._node_tess.clear()
+    def _replaced(self, scene: Scene, seq: int) -> None:
+        """The mirror was replaced by ``scene`` at ``seq`` (a snapshot, or a feed's jump)."""
+        self.models.forget_nodes()
         self._emit("snapshot", scene)
         self._check_synced()
 
@@ -606,16 +585,13 @@ class SessionClient:
         MAX_IN_FLIGHT ops are unacked.
         """
         op = _plain(validate(op, stamped=False))
-        if self._player is not None:
-            raise OpRejected("forbidden", "this client replays a recording; it cannot send ops")
-        if len(self._pending) >= MAX_IN_FLIGHT:
+        if self.feed is not None:
+            raise OpRejected("forbidden", "this client mirrors a feed; it cannot send ops")
+        if self.outbox.full:
             raise WouldBlock(f"{MAX_IN_FLIGHT} ops are waiting for their ack")
         if self.error is not None:
             raise self.error
-        cseq = self._next_cseq
-        self._next_cseq += 1
-        future = asyncio.get_running_loop().create_future()
-        self._pending[cseq] = (op, future)
+        cseq = self.outbox.add(op)
         ws = self._ws
         if ws is not None and not ws.closed:
             asyncio.get_running_loop().create_task(
@@ -629,28 +605,18 @@ class SessionClient:
 
         Raises OpRejected with the server's code and message.
         """
-        while len(self._pending) >= MAX_IN_FLIGHT:
+        while self.outbox.full:
             self._changed.clear()
             await self._changed.wait()
         return await self.wait_acked(self.send(op))
 
     async def wait_acked(self, cseq: int) -> int:
         """Wait for the ack of ``cseq``; returns its seq or raises OpRejected."""
-        if cseq in self._outcomes:
-            return self.acked_nowait(cseq)
-        entry = self._pending.get(cseq)
-        if entry is None:
-            raise KeyError(f"cseq={cseq} was never sent or its outcome was already consumed")
-        return await asyncio.shield(entry[1])
+        return await self.outbox.wait(cseq)
 
     def acked_nowait(self, cseq: int) -> int:
         """The seq of an acked op (OpRejected if it was rejected); WouldBlock while pending."""
-        if cseq not in self._outcomes:
-            raise WouldBlock(f"cseq={cseq} is not acked yet")
-        outcome = self._outcomes[cseq]
-        if isinstance(outcome, OpRejected):
-            raise outcome
-        return outcome
+        return self.outbox.outcome_nowait(cseq)
 
     def send_ephemeral(self, kind: str, **fields: Any) -> bool:
         """Send a presence/drag frame if connected; returns False when it was not sent."""
@@ -675,7 +641,7 @@ class SessionClient:
                 if self.error is not None:
                     raise self.error
                 if self._synced.is_set() and self.connected:
-                    if not self._pending:
+                    if not self.outbox:
                         return
                     self._changed.clear()
                     await self._changed.wait()
@@ -704,8 +670,8 @@ class SessionClient:
     async def sync_clock(self, samples: int = 8, *, timeout: float = 2.0) -> float:
         """Estimate server time - local time from ``samples`` pings, keeping the lowest round
         trip (its error is at most half that round trip). Returns and stores the offset.
-        A replay client has no server clock to sync: it returns 0."""
-        if self._player is not None:
+        A client on a feed has no server clock to sync: it returns 0."""
+        if self.feed is not None:
             return 0.0
         best: tuple[float, float] | None = None
         for _ in range(samples):
@@ -726,10 +692,10 @@ class SessionClient:
         return self.clock_offset
 
     def server_now(self) -> float:
-        """Estimated current server time (a replay client: the recorded session's time at the
-        player's position)."""
-        if self._player is not None:
-            return self._player.recorded_time()
+        """Estimated current server time (a client on a feed: the feed's time, e.g. the recorded
+        session's time at a replay player's position)."""
+        if self.feed is not None:
+            return self.feed.now()
         return self.clock.now() + self.clock_offset
 
     # -- state ------------------------------------------------------------------------------------
@@ -737,9 +703,9 @@ class SessionClient:
         return scene_hash(self.scene)
 
     async def server_state(self) -> dict:
-        """GET /api/sessions/{session}: the server's committed seq and scene hash (a replay
-        client: the player's seq and scene hash)."""
-        if self._player is not None:
+        """GET /api/sessions/{session}: the server's committed seq and scene hash (a client on a
+        feed: its mirror's seq and scene hash)."""
+        if self.feed is not None:
             return {"session": self.session, "seq": self.seq, "hash": self.scene_hash()}
         return await self._get_json(f"/api/sessions/{self.session}")
 
@@ -769,47 +735,35 @@ class SessionClient:
             role=self.role,
             epoch=self.epoch or 0,
             seq=self.seq,
-            ops_applied=s["ops_applied"],
-            snapshots=s["snapshots"],
-            pending=len(self._pending),
+            ops_applied=self.mirror.ops_applied,
+            snapshots=self.mirror.snapshots,
+            pending=len(self.outbox),
             acked=s["acked"],
             rejected=s["rejected"],
             reconnects=s["reconnects"],
             resumes=s["resumes"],
-            gaps=s["gaps"],
-            divergences=s["divergences"],
+            gaps=self.mirror.gaps,
+            divergences=self.mirror.divergences,
             frames_in=s["frames_in"],
             bytes_in=s["bytes_in"],
             eph_received=s["eph_received"],
-            models_downloaded=s["models_downloaded"],
-            tessellations=s["tessellations"],
+            models_downloaded=self.models.downloaded,
+            tessellations=self.models.tessellations,
             clock_offset=self.clock_offset,
             best_rtt=self.best_rtt,
             direct_delivery=self._direct is not None and self._direct.started,
         )
 
     # -- models and tessellation ------------------------------------------------------------------
-    async def model(self, sha256: str):
+    async def model(self, sha256: str) -> LatticeMesh:
         """The LatticeMesh of a model, downloaded once per sha256 (HTTP, token-authenticated;
-        a replay client takes it from the recording)."""
-        mesh = self._models.get(sha256)
-        if mesh is not None:
-            return mesh
-        lock = self._model_locks.setdefault(sha256, asyncio.Lock())
-        async with lock:
-            mesh = self._models.get(sha256)
-            if mesh is None:
-                from lattice_core.codec import decode
+        a client on a feed takes it from the feed)."""
+        return await self.models.model(sha256)
 
-                if self._player is not None:
-                    data = self._player.recording.models.get(sha256)
-                    if data is None:
-                        raise KeyError(f"model {sha256} is not embedded in the recording")
-                else:
-                    data = await self.download(f"/api/models/{sha256}")
-                self._stats["models_downloaded"] += 1
-                mesh = self._models[sha256] = await asyncio.to_thread(decode, data)
-        return mesh
+    async def _fetch_model(self, sha256: str) -> bytes:
+        if self.feed is not None:
+            return await self.feed.model(sha256)
+        return await self.download(f"/api/models/{sha256}")
 
     def set_lod(self, n: int) -> None:
         """Change the level of detail; the next :meth:`tessellation` calls re-tessellate."""
@@ -817,73 +771,13 @@ class SessionClient:
             raise ValueError(f"n={n} must be >= 1")
         self.n = n
 
-    async def tessellation(self, node_id: str, n: int | None = None):
+    async def tessellation(self, node_id: str, n: int | None = None) -> TriangleMesh:
         """The TriangleMesh of a node's model with its lattice edits, at level ``n`` (default the
         client's). Computed in a worker thread; cached per (model, n) and per edited node."""
-        n = self.n if n is None else n
         node = self.scene.nodes.get(node_id)
         if node is None:
             raise KeyError(f"node {node_id!r} is not in the scene")
-        base = await self.model(node.model)
-        edited = bool(node.vertices or node.vertex_weights or node.edge_weights)
-        if not edited:
-            key = (node.model, n)
-            tri = self._base_tess.get(key)
-            if tri is None:
-                tri = self._base_tess[key] = await asyncio.to_thread(_tessellate, base, n)
-                self._stats["tessellations"] += 1
-            return tri
-        cached = self._node_tess.get(node_id)
-        if cached is not None:
-            model, cn, verts, vw, ew, tri = cached
-            if (model, cn) == (node.model, n) and (verts, vw, ew) == (
-                id(node.vertices),
-                id(node.vertex_weights),
-                id(node.edge_weights),
-            ):
-                return tri
-        mesh = edited_mesh(base, node)
-        tri = await asyncio.to_thread(_tessellate, mesh, n)
-        self._stats["tessellations"] += 1
-        self._node_tess[node_id] = (
-            node.model,
-            n,
-            id(node.vertices),
-            id(node.vertex_weights),
-            id(node.edge_weights),
-            tri,
-        )
-        return tri
-
-
-def edited_mesh(base, node: Node):
-    """The node's model with its lattice edits applied (vertex moves, weight overrides)."""
-    mesh = base
-    if node.vertices:
-        vertices = np.array(base.vertices)
-        idx = np.fromiter(node.vertices.keys(), dtype=np.int64, count=len(node.vertices))
-        vertices[idx] = np.array(list(node.vertices.values()), dtype=np.float64)
-        mesh = mesh.with_vertices(vertices)
-    if node.vertex_weights or node.edge_weights:
-        vw = np.array(mesh.vertex_weights)
-        ew = np.array(mesh.edge_weights)
-        if node.vertex_weights:
-            vw[list(node.vertex_weights)] = list(node.vertex_weights.values())
-        if node.edge_weights:
-            ew[list(node.edge_weights)] = list(node.edge_weights.values())
-        mesh = mesh.with_weights(vw, ew)
-    return mesh
-
-
-def _tessellate(mesh, n: int):
-    from lattice_core import round_mesh
-
-    return round_mesh(mesh).tessellate(n)
-
-
-def _fail(future: asyncio.Future, error: Exception) -> None:
-    future.set_exception(error)
-    future.exception()  # nobody may await it (send without wait_acked): do not log it
+        return await self.models.tessellation(node, node_id, self.n if n is None else n)
 
 
 def _plain(value: Any) -> Any:
@@ -899,108 +793,3 @@ async def _send_quietly(ws: aiohttp.ClientWebSocketResponse, data: bytes) -> Non
     # A send racing a disconnect is not an error: unacked ops are resent on reconnect.
     with contextlib.suppress(ConnectionError, RuntimeError, aiohttp.ClientError):
         await ws.send_bytes(data)
-
-
-class _DirectFrames:
-    """Hands the binary messages of one aiohttp client WebSocket to a callback from the
-    protocol's data callback, instead of queueing each one for the reader task.
-
-    With ``ws.receive()``, every message wakes the task that awaits it (a future, a scheduled
-    step, three coroutine frames resumed), which is most of what a small frame costs a client:
-    bots reading 28,500 drag frames/s in one process spent about half their time there. The
-    callback runs in the same event-loop step that read the bytes, in arrival order. Everything
-    else (close, ping, pong and text messages, end of stream, errors) still goes to the socket's
-    own queue, so ``ws.receive()`` and ``ws.close()`` behave as before; an exception from the
-    callback is put on that queue too, and the receive loop sees it as a failed connection.
-
-    This swaps the message queue behind aiohttp's WebSocket parser, which aiohttp does not
-    offer publicly; :meth:`install` checks what it relies on and returns None (the client then
-    reads through ``receive()``) when this aiohttp is built differently.
-    """
-
-    _queue_class: type | None = None
-    _unavailable = False
-
-    def __init__(self, sink: Any, on_frame: Callable[[bytes], None]) -> None:
-        self._sink = sink
-        self._on_frame = on_frame
-        self.started = False
-
-    @classmethod
-    def install(
-        cls, ws: aiohttp.ClientWebSocketResponse, on_frame: Callable[[bytes], None]
-    ) -> _DirectFrames | None:
-        """Prepare to deliver ``ws``'s binary messages to ``on_frame(data)`` (from
-        :meth:`start` until :meth:`stop`; until then they are queued as usual). None if this
-        aiohttp cannot, or if messages are already queued."""
-        queue_class = cls._sink_class()
-        if queue_class is None:
-            return None
-        try:
-            from aiohttp._websocket.reader import WebSocketReader
-
-            protocol = ws._conn.protocol  # type: ignore[union-attr]
-            queue = ws._reader
-            if protocol is None or protocol._payload is not queue or queue._buffer:
-                return None
-            sink = queue_class(protocol, queue)
-            parser = WebSocketReader(sink, 0, False, True)
-            protocol.set_parser(parser, sink)
-            ws._parser = parser  # the response owns its parser (aiohttp releases it on close)
-        except (AttributeError, ImportError, TypeError) as exc:
-            log.debug("direct frame delivery unavailable: %r", exc)
-            return None
-        return cls(sink, on_frame)
-
-    def start(self) -> bool:
-        """Deliver directly from now on, if no message waits in the queue (it would be
-        overtaken): the caller reads those first and calls again."""
-        if self._sink.queue._buffer:
-            return False
-        self._sink.on_frame = self._on_frame
-        self.started = True
-        return True
-
-    def stop(self) -> None:
-        """Later binary messages go to the socket's queue (nobody reads them any more)."""
-        self._sink.on_frame = None
-        self.started = False
-
-    @classmethod
-    def _sink_class(cls) -> type | None:
-        if cls._queue_class is None and not cls._unavailable:
-            try:
-                from aiohttp._websocket.reader import WebSocketDataQueue
-            except ImportError:
-                cls._unavailable = True
-                return None
-
-            class Sink(WebSocketDataQueue):  # type: ignore[misc, valid-type]
-                def __init__(self, protocol: Any, queue: Any) -> None:
-                    super().__init__(protocol, 2**16, loop=asyncio.get_running_loop())
-                    self.queue = queue
-                    self.on_frame: Callable[[bytes], None] | None = None
-
-                def feed_data(self, data: Any, size: int) -> None:
-                    on_frame = self.on_frame
-                    if on_frame is None or data[0] is not aiohttp.WSMsgType.BINARY:
-                        self.queue.feed_data(data, size)
-                        return
-                    try:
-                        on_frame(data[1])
-                    except Exception as exc:  # never into aiohttp's parser: fail the connection
-                        log.exception("handling a frame from the server failed")
-                        self.on_frame = None
-                        self.queue.set_exception(exc)
-
-                def feed_eof(self) -> None:
-                    self.queue.feed_eof()
-
-                def is_eof(self) -> bool:
-                    return self.queue.is_eof()
-
-                def set_exception(self, exc: BaseException, *cause: BaseException) -> None:
-                    self.queue.set_exception(exc, *cause)
-
-            cls._queue_class = Sink
-        return cls._queue_class

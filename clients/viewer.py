@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.client import SessionClient, edited_mesh
+from clients.client import SessionClient
+from clients.models import edited_mesh
 from session.scene import Scene
 from session.timeline import node_matrix
 

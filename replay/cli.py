@@ -269,13 +269,14 @@ async def screenshot(
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     import pyvista as pv
 
-    from clients.client import SessionClient, edited_mesh
+    from clients.models import edited_mesh
     from clients.viewer import SceneView
+    from replay.mirror import client_for
     from replay.player import Player
 
     player = Player(recording)
     player.seek(player.duration if at is None else at)
-    client = SessionClient.from_player(player, n=n)
+    client = client_for(player, n=n)
     await client.connect()
     try:
         meshes, bases = {}, {}

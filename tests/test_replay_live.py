@@ -18,6 +18,7 @@ import pytest
 from clients.client import SessionClient
 from replay.format import Recording, RecordingError
 from replay.live import ReplayFollower, replay_position
+from replay.mirror import client_for
 from replay.player import Player
 from replay.synthetic import synthetic_recording
 from session.clock import ManualClock
@@ -118,7 +119,7 @@ async def test_an_audience_stays_on_the_hosts_moment(tmp_path, lrec):
         assert replay_position(playback, now, recording.duration) == recording.duration
 
         # A local mirror of a follower's player is an ordinary SessionClient.
-        mirror = SessionClient.from_player(audience[1].player)
+        mirror = client_for(audience[1].player)
         await mirror.connect()
         assert mirror.scene_hash() == audience[1].player.scene_hash()
         await mirror.close()

@@ -12,6 +12,7 @@ import pytest
 
 from clients.client import SessionClient
 from replay.format import Recording
+from replay.mirror import PlayerFeed, client_for
 from replay.player import INCREMENTAL_OPS, Player, transport_position
 from replay.synthetic import synthetic_recording
 from session.clock import ManualClock
@@ -230,8 +231,8 @@ async def test_run_applies_ops_on_time():
 async def test_session_client_on_a_player(recording, through):
     clock = ManualClock()
     player = Player(recording, clock=clock)
-    client = SessionClient.from_player(player, n=2)
-    assert client.player is player and not client.connected
+    client = client_for(player, n=2)
+    assert client.feed.player is player and not client.connected
     ops, snapshots, states = [], [], []
     client.on("op", lambda record, scene: ops.append(record["seq"]))
     client.on("snapshot", lambda scene: snapshots.append(scene))
@@ -252,7 +253,7 @@ async def test_session_client_on_a_player(recording, through):
     await asyncio.sleep(0)
     player.step()
     await wait
-    with pytest.raises(OpRejected, match="forbidden: this client replays a recording"):
+    with pytest.raises(OpRejected, match="forbidden: this client mirrors a feed"):
         client.send({"type": "chat.post", "text": "hello"})
     node = sorted(client.scene.nodes)[0]
     tri = await client.tessellation(node, n=1)
@@ -265,11 +266,11 @@ async def test_session_client_on_a_player(recording, through):
     assert client.seq == player.seq - 1  # detached: no longer follows
 
 
-def test_session_client_needs_a_url_or_a_player(recording):
+def test_session_client_needs_a_url_or_a_feed(recording):
     with pytest.raises(ValueError, match="url is required"):
         SessionClient()
     with pytest.raises(ValueError, match="not both"):
-        SessionClient("http://127.0.0.1:1", "t", player=Player(recording))
+        SessionClient("http://127.0.0.1:1", "t", feed=PlayerFeed(Player(recording)))
 
 
 def test_screenshot_of_a_recording(tmp_path, capsys):
