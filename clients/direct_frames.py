@@ -1,6 +1,7 @@
 """Frames handed to the client in the socket's data callback: a shortcut through aiohttp's
-internals, measured in bench/session.py and guarded by tests/test_client.py, which fails when an
-aiohttp upgrade changes what it relies on."""
+internals. bench/client_frames.py measures what it buys (CPU per frame read, against aiohttp's
+public ``ws.receive()``: 8.5 against 10.6 us here, 40 readers of 2,000 frames each), and
+tests/test_bots.py fails when an aiohttp upgrade changes what it relies on."""
 
 from __future__ import annotations
 

@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+import aiohttp
 import numpy as np
 import pytest
 import pytest_asyncio
@@ -525,7 +526,13 @@ async def test_bots_read_frames_in_the_socket_callback_and_miss_none(server):
     stats = viewer.statistics()
     await sender.close()
     await viewer.close()
-    assert stats.direct_delivery and sender.statistics().direct_delivery is False  # closed
+    # The shortcut through aiohttp's internals (clients/direct_frames.py, measured by
+    # bench/client_frames.py) must still install: an aiohttp upgrade that breaks it fails here.
+    assert stats.direct_delivery, (
+        f"DirectFrames did not install on aiohttp {aiohttp.__version__}: update "
+        "clients/direct_frames.py to its reader internals, or drop the shortcut"
+    )
+    assert sender.statistics().direct_delivery is False  # closed
     assert [f["ct"] for f in got] == [float(k) for k in range(200)]  # in order, none lost
     assert stats.eph_received == 200 and stats.ops_applied >= 1
 

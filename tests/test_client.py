@@ -346,3 +346,116 @@ async def test_a_record_the_mirror_cannot_apply_triggers_a_resync_not_a_crash(tm
     finally:
         await client.close()
         await running.stop()
+
+
+# -- what the welcome tells the client --------------------------------------------------------
+
+
+class ScriptedServer:
+    """A WebSocket endpoint that speaks just enough of the protocol to script what a client is
+    told: each connection reads hello, sends ``welcomes[k]`` (None: no welcome) and closes with
+    ``codes[k]``. The real server's welcome is tested in tests/test_server.py."""
+
+    def __init__(self, welcomes: list[dict | None], codes: list[int]) -> None:
+        self.welcomes, self.codes = welcomes, codes
+        self.connections = 0
+        self.url = ""
+
+    async def __aenter__(self) -> ScriptedServer:
+        from aiohttp import web
+
+        async def ws_handler(request):
+            ws = web.WebSocketResponse()
+            await ws.prepare(request)
+            k = min(self.connections, len(self.codes) - 1)
+            self.connections += 1
+            await ws.receive()  # hello
+            welcome = self.welcomes[k]
+            if welcome is not None:
+                frame = {
+                    "t": "welcome",
+                    "v": 1,
+                    "session": "s1",
+                    "participant": "p1",
+                    "role": "viewer",
+                    "epoch": 1,
+                    "head": 0,
+                    "server_time": 0.0,
+                    "mode": "resume",
+                    "limits": {},
+                    **welcome,
+                }
+                await ws.send_bytes(msgpack.packb(frame))
+            await ws.close(code=self.codes[k])
+            return ws
+
+        app = web.Application()
+        app.router.add_get("/ws", ws_handler)
+        self._runner = web.AppRunner(app)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, "127.0.0.1", 0)
+        await site.start()
+        self.url = f"http://127.0.0.1:{self._runner.addresses[0][1]}"
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self._runner.cleanup()
+
+
+PERMISSIONS = {"ops": {"chat.post": ["host", "editor"]}, "eph": {"drag": ["host"]}, "own_only": {}}
+
+
+@pytest.mark.asyncio
+async def test_the_welcome_decides_which_close_codes_end_reconnecting():
+    from session.protocol import CLOSE_FORBIDDEN
+
+    # The first server does not count 4003 as fatal: the client reconnects; the second does.
+    welcomes = [
+        {"fatal_close_codes": [4001], "permissions": PERMISSIONS},
+        {"fatal_close_codes": [CLOSE_FORBIDDEN]},
+    ]
+    async with ScriptedServer(welcomes, [CLOSE_FORBIDDEN, CLOSE_FORBIDDEN]) as server:
+        client = SessionClient(server.url, "t", backoff_base=0.01, backoff_cap=0.02)
+        with contextlib.suppress(ClientRejected, TimeoutError):
+            await client.connect(timeout=5)
+        for _ in range(200):
+            if client.error is not None:
+                break
+            await asyncio.sleep(0.01)
+        await client.close()
+    assert server.connections == 2
+    assert client.error is not None and client.error.close_code == CLOSE_FORBIDDEN
+    assert client.fatal_close_codes == {CLOSE_FORBIDDEN}
+    assert client.permissions == PERMISSIONS  # kept: the second welcome sent none
+
+
+@pytest.mark.asyncio
+async def test_before_any_welcome_the_protocol_codes_end_reconnecting():
+    from session.protocol import CLOSE_UNAUTHORIZED
+
+    async with ScriptedServer([None], [CLOSE_UNAUTHORIZED]) as server:
+        client = SessionClient(server.url, "t", backoff_base=0.01, backoff_cap=0.02)
+        with pytest.raises(ClientRejected):
+            await client.connect(timeout=5)
+        await client.close()
+    assert server.connections == 1 and client.error.close_code == CLOSE_UNAUTHORIZED
+    assert client.permissions is None
+
+
+@pytest.mark.asyncio
+async def test_a_malformed_close_code_list_is_ignored(caplog):
+    from session.protocol import CLOSE_NO_SESSION
+
+    welcomes = [{"fatal_close_codes": "all of them", "permissions": ["nope"]}]
+    async with ScriptedServer(welcomes, [CLOSE_NO_SESSION]) as server:
+        client = SessionClient(server.url, "t", backoff_base=0.01, backoff_cap=0.02)
+        with contextlib.suppress(ClientRejected, TimeoutError):
+            await client.connect(timeout=5)
+        for _ in range(200):
+            if client.error is not None:
+                break
+            await asyncio.sleep(0.01)
+        await client.close()
+    assert server.connections == 1  # the fallback list still holds 4004
+    assert client.permissions is None
+    assert "fatal_close_codes='all of them' is not a list of ints" in caplog.text
