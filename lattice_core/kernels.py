@@ -27,22 +27,9 @@ _jit = numba.njit(cache=True, nogil=True, boundscheck=False)
 
 
 @_jit
-def bounds(vertices):  # pragma: no cover - compiled
-    """(2, 3) min and max corner: one pass (numpy's reductions along the short axis are slow)."""
-    out = np.empty((2, 3))
-    for k in range(3):
-        out[0, k] = out[1, k] = vertices[0, k]
-    for i in range(1, len(vertices)):
-        for k in range(3):
-            x = vertices[i, k]
-            out[0, k] = min(out[0, k], x)
-            out[1, k] = max(out[1, k], x)
-    return out
-
-
-@_jit
 def first_degenerate_face(offsets, indices, vertices) -> int:  # pragma: no cover - compiled
-    """The first face whose vector area is at most 1e-12 of its longest edge squared, or -1.
+    """The first face whose vector area is at most 1e-12 of its longest edge squared, or -1:
+    the compiled twin of :func:`lattice_core.mesh.first_degenerate_face`, for moved positions.
 
     Every warm re-tessellation validates the moved positions, and numpy's dozen passes over
     the half-edges cost more than the rest of a small mesh's tessellation.

@@ -7,7 +7,8 @@ from functools import cached_property
 
 import numpy as np
 
-from lattice_core.topology import LatticeMeshError, Topology, _frozen, build_topology
+from lattice_core.errors import LatticeMeshError
+from lattice_core.topology import Topology, _frozen, build_topology
 
 EdgeWeights = np.ndarray | Mapping[tuple[int, int], float] | None
 
@@ -52,7 +53,9 @@ class LatticeMesh:
         self.vertices = _frozen(vertices)
         self.vertex_weights = _frozen(_check_vertex_weights(vertex_weights, len(vertices)))
         self.edge_weights = _frozen(_check_edge_weights(edge_weights, topology))
-        _check_degenerate_faces(self.vertices, topology)
+        # A new mesh is checked with numpy: the compiled twin would import numba (about 1 s)
+        # for a check that runs once per model; moved positions take the compiled one.
+        _raise_if_degenerate(first_degenerate_face(topology, self.vertices), topology)
 
     # -- views ------------------------------------------------------------------------------
     @property
@@ -80,9 +83,7 @@ class LatticeMesh:
     @cached_property
     def bounding_box(self) -> np.ndarray:
         """(2, 3) min and max corner."""
-        from lattice_core import kernels
-
-        return _frozen(kernels.bounds(self.vertices))
+        return _frozen(np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)]))
 
     @property
     def diagonal(self) -> float:
@@ -98,7 +99,12 @@ class LatticeMesh:
         """Same topology and weights, new positions (validated; the weights already are)."""
         vertices = _check_vertices(vertices)
         _check_count(self.topology, vertices)
-        _check_degenerate_faces(vertices, self.topology)
+        # The warm path (a presenter dragging vertices re-validates every frame): compiled.
+        from lattice_core import kernels
+
+        topology = self.topology
+        bad = kernels.first_degenerate_face(topology.offsets, topology.indices, vertices)
+        _raise_if_degenerate(bad, topology)
         mesh = object.__new__(LatticeMesh)
         mesh.topology = self.topology
         mesh.vertices = _frozen(vertices)
@@ -199,11 +205,28 @@ def _check_edge_weights(weights: EdgeWeights, topology: Topology) -> np.ndarray:
     return array
 
 
-def _check_degenerate_faces(vertices: np.ndarray, topology: Topology) -> None:
-    """Reject faces whose vector area vanishes (collinear or coincident corners)."""
-    from lattice_core import kernels
+def first_degenerate_face(topology: Topology, vertices: np.ndarray) -> int:
+    """The first face whose vector area is at most 1e-12 of its longest edge squared, or -1.
 
-    bad = kernels.first_degenerate_face(topology.offsets, topology.indices, vertices)
+    The sum over a face's corners of (p_i - p_0) x (p_i+1 - p_0) is twice its vector area; it
+    vanishes for collinear or coincident corners. Vectorised over all corners; the compiled
+    twin :func:`lattice_core.kernels.first_degenerate_face` computes the same in one pass.
+    """
+    offsets, indices = topology.offsets, topology.indices
+    starts = offsets[:-1]
+    sizes = np.diff(offsets)
+    following = np.arange(1, len(indices) + 1)
+    following[offsets[1:] - 1] = starts  # each face's last corner wraps to its first
+    origin = vertices[np.repeat(indices[starts], sizes)]
+    s = vertices[indices] - origin
+    d = vertices[indices[following]] - origin
+    area = np.add.reduceat(np.cross(s, d), starts, axis=0)
+    longest2 = np.maximum.reduceat(np.einsum("ij,ij->i", d - s, d - s), starts)
+    bad = np.flatnonzero(np.sqrt(np.einsum("ij,ij->i", area, area)) <= 1e-12 * longest2)
+    return int(bad[0]) if len(bad) else -1
+
+
+def _raise_if_degenerate(bad: int, topology: Topology) -> None:
     if bad >= 0:
         face = topology.indices[topology.offsets[bad] : topology.offsets[bad + 1]]
         raise LatticeMeshError(f"face {bad} {face.tolist()} is degenerate (zero area)")

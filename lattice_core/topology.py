@@ -19,8 +19,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from lattice_core.errors import LatticeMeshError
 
@@ -133,6 +131,9 @@ class Topology:
         return self.n_vertices - self.n_edges + self.n_faces
 
     def n_components(self) -> int:
+        import scipy.sparse as sp  # imported on first use: importing topology stays light
+        from scipy.sparse.csgraph import connected_components
+
         graph = sp.coo_matrix(
             (np.ones(self.n_edges), (self.edges[:, 0], self.edges[:, 1])),
             shape=(self.n_vertices, self.n_vertices),
@@ -296,6 +297,9 @@ def _check_vertex_manifold(he_src, he_next, he_twin, he_prev, n_vertices) -> Non
     h = np.flatnonzero(he_twin >= 0)
     neighbour = he_next[he_twin[h]]
     n = len(he_src)
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
     graph = sp.coo_matrix((np.ones(len(h)), (h, neighbour)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     fans = np.unique(he_src * n + labels)

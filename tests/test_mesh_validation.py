@@ -256,3 +256,43 @@ def test_with_vertices_validates_the_new_positions(vertices, message):
     moved = mesh.with_vertices(CUBE_V + 1)
     assert moved.topology is mesh.topology and moved.vertex_weights is mesh.vertex_weights
     assert not moved.vertices.flags.writeable and moved.bounding_box.tolist()[0] == [1, 1, 1]
+
+
+def test_the_numpy_and_compiled_degeneracy_checks_agree():
+    """A new mesh is checked with numpy, moved positions with the compiled twin: same answer
+    over the shape zoo, jittered, and with one face collapsed in each way it can be."""
+    from lattice_core import kernels
+    from lattice_core.mesh import first_degenerate_face
+    from tests.shapes import ALL, jittered
+
+    rng = np.random.default_rng(3)
+    for name, make in ALL.items():
+        mesh = jittered(make())
+        topo = mesh.topology
+        for trial in range(4):
+            v = np.array(mesh.vertices)
+            face = int(rng.integers(topo.n_faces))
+            corners = topo.indices[topo.offsets[face] : topo.offsets[face + 1]]
+            if trial == 1:  # coincident corners: the whole face at one point
+                v[corners] = v[corners[0]]
+            elif trial == 2:  # collinear corners
+                v[corners] = v[corners[0]] + np.outer(np.arange(len(corners)), [1.0, 2.0, 3.0])
+            elif trial == 3:  # a tiny but real area stays valid in both
+                v[corners] = v[corners[0]] + 1e-3 * (v[corners] - v[corners[0]])
+            got = first_degenerate_face(topo, v)
+            assert got == kernels.first_degenerate_face(topo.offsets, topo.indices, v), name
+            assert (got >= 0) == (trial in (1, 2)), (name, trial, got)
+
+
+def test_importing_the_core_imports_nothing_heavy():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, lattice_core; "
+        "print(' '.join(m for m in ('numpy', 'scipy', 'numba') if m in sys.modules)); "
+        "print(sum(m.startswith('lattice_core') for m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    heavy, modules = out.stdout.splitlines()
+    assert heavy == "" and int(modules) == 1, out.stdout

@@ -24,10 +24,10 @@ Tessellated surfaces (:func:`export_surface`) go to binary glTF 2.0 (``.glb``: p
 normals, uint32 indices; node scale converts the model units to glTF's metres) or X3D XML
 ``IndexedTriangleSet`` (``.x3d``). STL/OBJ/PLY are :func:`lattice_core.io.write_triangles`.
 
-Every failure to read is a :class:`~lattice_core.io.MeshFileError` naming the file and line.
+Every failure to read is a :class:`~lattice_core.errors.MeshFileError` naming the file and line.
+``lattice export`` is :mod:`lattice_core.x3d.cli`.
 """
 
-from lattice_core.x3d.cli import add_export
 from lattice_core.x3d.common import LATTICE_EXTENSIONS, SURFACE_EXTENSIONS
 from lattice_core.x3d.lattice import export_lattice, import_lattice
 from lattice_core.x3d.surface import export_surface
@@ -35,7 +35,6 @@ from lattice_core.x3d.surface import export_surface
 __all__ = [
     "LATTICE_EXTENSIONS",
     "SURFACE_EXTENSIONS",
-    "add_export",
     "export_lattice",
     "export_surface",
     "import_lattice",
