@@ -114,7 +114,7 @@ def _draco_bytes(mesh: LatticeMesh, bits: int) -> int | None:
 
 
 def _generated() -> dict[str, LatticeMesh]:
-    from tests import shapes
+    from lattice_testkit import shapes
 
     return {
         "icosphere(3) tris": shapes.icosphere(3),

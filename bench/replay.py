@@ -1,7 +1,7 @@
 """Replay benchmark: a synthetic 2-hour, 200,000-op recording; file size, load and seek times.
 
-The session is generated through the real server code (replay/synthetic.py: a Room with its
-validation, stamping and apply, on an in-memory log and a manual clock), exported with the
+The session is generated through the real server code (lattice_testkit/synthetic.py: a Room
+with its validation, stamping and apply, on an in-memory log and a manual clock), exported with the
 Recorder (keyframes every 1,000 ops or 60 s), written to a temporary file and read back.
 Seeks go to random positions (seeded) in the order drawn, as a user scrubbing would, each
 through the nearest keyframe; the worst case (the op just before a keyframe) is timed too.
@@ -24,10 +24,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from lattice_testkit.synthetic import SESSION, synthetic_log
 from replay.format import Recording
 from replay.player import Player, verify
 from replay.recorder import export_store
-from replay.synthetic import SESSION, synthetic_log
 
 TARGET_MS = 300.0
 

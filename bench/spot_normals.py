@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import lattice_core as lc
 from lattice_core import gregory
-from tests import doo_sabin
+from lattice_testkit import doo_sabin
 
 DATA = Path(
     os.environ.get("LATTICE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")

@@ -33,8 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import lattice_core as lc
 from lattice_core import codec
 from lattice_core.demo import demo_model
-from tests import shapes
-from tests.web_support import CHROMIUM, CHROMIUM_ARGS, WEB, static_server
+from lattice_testkit import shapes
+from lattice_testkit.web import CHROMIUM, CHROMIUM_ARGS, WEB, static_server
 
 LEVELS = (4, 8, 16)
 REPEAT = 15

@@ -18,23 +18,12 @@ from lattice_core import LatticeMesh, codec
 from lattice_core.codec import CodecError
 from lattice_core.codec.rangecoder import PROB_INIT, RangeDecoder, RangeEncoder, UIntModel
 from lattice_core.files import load
-from tests import shapes
+from lattice_testkit import shapes
 
 GOLDEN = Path(__file__).resolve().parent / "golden" / "v1"
 
 
 # -- shapes -------------------------------------------------------------------------------------
-
-
-def mixed_polygons() -> LatticeMesh:
-    """Open patch of triangles, quads and a pentagon (face sizes 3, 4, 5)."""
-    v = np.array(
-        [[0, 0, 0], [1, 0, 0.1], [2, 0, 0], [2, 1, 0.2], [1, 1, 0.3], [0, 1, 0.1], [0.5, 1.8, 0.2],
-         [1.5, 1.8, 0.4], [1, 2.5, 0.2], [2.6, 2.0, 0.1]],
-        dtype=float,
-    )  # fmt: skip
-    faces = [[0, 1, 4, 5], [1, 2, 3, 4], [5, 4, 6], [4, 3, 7], [4, 7, 8, 6], [3, 9, 7]]
-    return LatticeMesh(v, faces)
 
 
 def closed_mix() -> LatticeMesh:
@@ -43,13 +32,6 @@ def closed_mix() -> LatticeMesh:
     faces = [f.tolist() for f in prism.faces]
     a, b, c, d = faces.pop(3)
     return LatticeMesh(prism.vertices, [*faces, [a, b, c], [a, c, d]])
-
-
-def two_components() -> LatticeMesh:
-    cube, tet = shapes.cube(), shapes.tetrahedron()
-    v = np.concatenate([cube.vertices, tet.vertices + 5.0])
-    faces = [f.tolist() for f in cube.faces] + [(f + cube.n_vertices).tolist() for f in tet.faces]
-    return LatticeMesh(v, faces)
 
 
 def scrambled(mesh: LatticeMesh, seed: int = 3) -> LatticeMesh:
@@ -82,12 +64,12 @@ def with_weights(mesh: LatticeMesh, seed: int = 5) -> LatticeMesh:
 SHAPES = {
     "cube": shapes.cube,
     "open_grid": lambda: shapes.open_grid(7, 6),
-    "mixed_polygons": mixed_polygons,
+    "mixed_polygons": shapes.mixed_polygons,
     "closed_mix": closed_mix,
     "icosphere": lambda: shapes.jittered(shapes.icosphere(2), 0.03),
     "torus": lambda: shapes.jittered(shapes.torus(12, 8), 0.02),
     "icosahedron_with_hole": shapes.icosahedron_with_hole,
-    "two_components": two_components,
+    "two_components": shapes.two_components,
     "scrambled_torus": lambda: scrambled(shapes.torus(6, 5)),
 }
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from lattice_core import LatticeMesh, LatticeMeshError, codec
 from lattice_cli import main
+from lattice_core import LatticeMesh, LatticeMeshError, codec
 from lattice_core.convert import convert, convert_with_report, read_dense
 from lattice_core.features import merge_quads, sharp_edges
 from tests.test_simplify import genus_two

@@ -263,7 +263,7 @@ def test_the_numpy_and_compiled_degeneracy_checks_agree():
     over the shape zoo, jittered, and with one face collapsed in each way it can be."""
     from lattice_core import kernels
     from lattice_core.mesh import first_degenerate_face
-    from tests.shapes import ALL, jittered
+    from lattice_testkit.shapes import ALL, jittered
 
     rng = np.random.default_rng(3)
     for name, make in ALL.items():

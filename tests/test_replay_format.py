@@ -14,6 +14,7 @@ import zlib
 import msgpack
 import pytest
 
+from lattice_testkit.synthetic import SESSION, synthetic_log
 from replay.format import (
     FRAME,
     KIND_HEADER,
@@ -29,7 +30,6 @@ from replay.format import (
 )
 from replay.player import Player, verify
 from replay.recorder import Recorder, export_store
-from replay.synthetic import SESSION, synthetic_log
 from session.ops import IDENTITY
 from session.scene import EMPTY_SCENE, apply, encode_scene, scene_hash
 

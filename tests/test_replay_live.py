@@ -16,11 +16,11 @@ import aiohttp
 import pytest
 
 from clients.client import SessionClient
+from lattice_testkit.synthetic import synthetic_recording
 from replay.format import Recording, RecordingError
 from replay.live import ReplayFollower, replay_position
 from replay.mirror import client_for
 from replay.player import Player
-from replay.synthetic import synthetic_recording
 from session.clock import ManualClock
 from session.ops import OpRejected
 from session.protocol import Limits

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from lattice_cli import main
+from lattice_testkit.synthetic import demo_model_bytes
 from replay.format import Recording
 from replay.obfuscate import Scrambler, obfuscate, obfuscate_lat
 from replay.player import Player, verify
 from replay.recorder import Recorder, export_store
-from replay.synthetic import demo_model_bytes
 from session.clock import ManualClock
 from session.ops import IDENTITY
 from session.room import Room

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from clients.client import SessionClient
+from lattice_testkit.synthetic import synthetic_recording
 from replay.format import Recording
 from replay.mirror import PlayerFeed, client_for
 from replay.player import INCREMENTAL_OPS, Player, transport_position
-from replay.synthetic import synthetic_recording
 from session.clock import ManualClock
 from session.ops import OpRejected
 from session.scene import EMPTY_SCENE, Playback, Segment, apply, scene_hash

@@ -7,9 +7,9 @@ import pytest
 import scipy.sparse as sp
 
 import lattice_core as lc
-from tests import doo_sabin, shapes
+from lattice_testkit import doo_sabin, shapes
+from lattice_testkit.shapes import ALL, CLOSED, OPEN
 from tests.conftest import SHARED_DATA
-from tests.shapes import ALL, CLOSED, OPEN
 
 RNG_SEED = 20261214
 

@@ -21,10 +21,10 @@ import pytest
 import pytest_asyncio
 from PIL import Image
 
+from lattice_testkit.web import WEB
 from session.demo import setup_demo
 from session.server import ServerConfig, start_server
 from session.web import CONTENT_SECURITY_POLICY
-from tests.web_support import WEB
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
 

@@ -18,11 +18,9 @@ from pathlib import Path
 
 import pytest
 
+from lattice_testkit.web import WEB, node_executable, static_server
 from tests.web_support import (
     GOLDEN_LEVELS,
-    WEB,
-    node_executable,
-    static_server,
     write_lat_golden,
     write_scene_golden,
     write_surface_golden,

@@ -24,14 +24,14 @@ import msgpack
 import pytest
 import pytest_asyncio
 
+from lattice_testkit.synthetic import SESSION, synthetic_log, synthetic_recording
+from lattice_testkit.web import WEB, node_executable
 from replay.format import Recording, RecordingError
 from replay.player import Player
 from replay.recorder import Recorder
-from replay.synthetic import SESSION, synthetic_log, synthetic_recording
 from session.clock import ManualClock
 from session.scene import EMPTY_SCENE, apply
 from session.server import ServerConfig, start_server
-from tests.web_support import WEB, node_executable
 
 N_OPS = 600
 SECONDS = 120.0

@@ -13,11 +13,11 @@ import pytest
 import trimesh
 
 import lattice_core
-from lattice_core import LatticeMesh, codec, round_mesh
 from lattice_cli import main as cli_main
+from lattice_core import LatticeMesh, codec, round_mesh
 from lattice_core.io import MeshFileError
 from lattice_core.x3d import export_lattice, export_surface, import_lattice
-from tests import shapes
+from lattice_testkit import shapes
 from tests.test_codec import SHAPES, assert_same_connectivity, with_weights
 
 ENCODINGS = (".x3d", ".x3dv", ".wrl")

@@ -1,4 +1,5 @@
-"""Shared pieces of the web-client tests and bench/web.py: golden vectors, node, chromium.
+"""Shared pieces of the web-client tests: golden vectors, node, the chromium fixture (the browser
+settings and the static server are in lattice_testkit.web, which bench/web.py uses too).
 
 The Python core is the reference: :func:`write_surface_golden` rounds and tessellates a zoo of
 models and writes, per model and tessellation number, the arrays the JavaScript port must
@@ -19,42 +20,20 @@ expected evaluate() points and normals.
 from __future__ import annotations
 
 import json
-import mimetypes
-import os
-import shutil
 from collections.abc import Callable
-from contextlib import asynccontextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
 import pytest_asyncio
-from aiohttp import web
 
 import lattice_core as lc
 from lattice_core.demo import demo_model
-from tests import shapes
+from lattice_testkit import shapes
+from lattice_testkit.web import CHROMIUM, CHROMIUM_ARGS
 
-REPO = Path(__file__).resolve().parents[1]
-WEB = REPO / "clients" / "web"
-CHROMIUM = os.environ.get("CHROMIUM_PATH", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
 GOLDEN_LEVELS = range(1, 7)
 GOLDEN_FORMAT = 1
-
-
-def node_executable() -> str | None:
-    return shutil.which("node")
 
 
 # -- the model zoo ---------------------------------------------------------------------------
@@ -195,25 +174,6 @@ async def browser():
             yield instance
         finally:
             await instance.close()
-
-
-@asynccontextmanager
-async def static_server(folders: dict[str, Path]):
-    """Serve folders (URL prefix -> directory) on 127.0.0.1:0; yields the base URL."""
-    mimetypes.add_type("text/javascript", ".js")
-    mimetypes.add_type("text/javascript", ".mjs")
-    app = web.Application()
-    for prefix, folder in folders.items():
-        app.router.add_static(prefix, folder, follow_symlinks=True)
-    runner = web.AppRunner(app)
-    await runner.setup()
-    site = web.TCPSite(runner, "127.0.0.1", 0)
-    await site.start()
-    port = site._server.sockets[0].getsockname()[1]
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        await runner.cleanup()
 
 
 # -- scene golden ------------------------------------------------------------------------------

@@ -22,8 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from lattice_core import LatticeMesh, codec
-from tests import shapes
-from tests.test_codec import mixed_polygons, two_components
+from lattice_testkit import shapes
+from lattice_testkit.shapes import mixed_polygons, two_components
 
 OUT = Path(__file__).resolve().parent / "v1"
 

@@ -1,4 +1,4 @@
-"""Named test shapes (the design note's fixtures), generated in code, tagged by topology class."""
+"""Named test shapes, generated in code, tagged by topology class (:data:`CLOSED`, :data:`OPEN`)."""
 
 from __future__ import annotations
 
@@ -151,6 +151,25 @@ def jittered(mesh: LatticeMesh, amount: float = 0.08, seed: int = 7) -> LatticeM
     rng = np.random.default_rng(seed)
     scale = amount * mesh.diagonal / np.sqrt(3)
     return mesh.with_vertices(mesh.vertices + rng.uniform(-scale, scale, mesh.vertices.shape))
+
+
+def mixed_polygons() -> LatticeMesh:
+    """Open patch of triangles, quads and a pentagon (face sizes 3, 4, 5)."""
+    v = np.array(
+        [[0, 0, 0], [1, 0, 0.1], [2, 0, 0], [2, 1, 0.2], [1, 1, 0.3], [0, 1, 0.1], [0.5, 1.8, 0.2],
+         [1.5, 1.8, 0.4], [1, 2.5, 0.2], [2.6, 2.0, 0.1]],
+        dtype=float,
+    )  # fmt: skip
+    faces = [[0, 1, 4, 5], [1, 2, 3, 4], [5, 4, 6], [4, 3, 7], [4, 7, 8, 6], [3, 9, 7]]
+    return LatticeMesh(v, faces)
+
+
+def two_components() -> LatticeMesh:
+    """A cube and a tetrahedron beside it: two closed components."""
+    box, tet = cube(), tetrahedron()
+    v = np.concatenate([box.vertices, tet.vertices + 5.0])
+    faces = [f.tolist() for f in box.faces] + [(f + box.n_vertices).tolist() for f in tet.faces]
+    return LatticeMesh(v, faces)
 
 
 CLOSED = {
