@@ -1,5 +1,6 @@
 # lattice-session developer entry points. Everything runs from .venv/bin; nothing is activated.
-#   make test    venv + editable install (.[test]) + web client build + ruff + pytest
+#   make test    venv + editable install (.[test]) + web client build + lint + pytest (what CI runs)
+#   make test-fast   pytest without the tests marked slow (the edit-test loop; no lint, no web build)
 #   make demo    start the session server with the demo session and print its links
 #   make lint    ruff check + ruff format --check
 #   make format  ruff format + ruff check --fix
@@ -15,10 +16,13 @@ export VTK_DEFAULT_OPENGL_WINDOW ?= vtkEGLRenderWindow
 # uv on PATH, else the one installed into the venv (after the pip fallback below).
 UV = $(shell command -v uv 2>/dev/null || echo $(VENV)/bin/uv)
 
-.PHONY: test demo lint format bench venv install web lock
+.PHONY: test test-fast demo lint format bench venv install web lock
 
 test: install web lint
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+test-fast: install
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 # The main job on its embedded defaults: the session server with the demo session on
 # 127.0.0.1:8765 (data in ./lattice-data); it prints the presenter and viewer links.

@@ -123,6 +123,7 @@ async def test_reconnect_storm_resumes_everyone_exactly_once(server):
     assert report["messages"]["reconnects"] >= 6
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_path):
     limits = Limits(send_queue_bytes=16 * 1024)
@@ -163,6 +164,7 @@ async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_pat
     assert len(slow["resync_at"]) <= slow["resyncs"]  # seen by the 1 s samples, or at the end
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_isolated_bot_runs_idle_answers_calls_and_reports(server):
     from clients.bots.isolated import IsolatedBot, IsolatedSpec
@@ -291,6 +293,7 @@ async def test_conference_against_the_relay(tmp_path):
     assert report["ack_ms"]["count"] > 0 and report["server_cpu"] is not None
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_two_bot_processes_merge_their_measurements(server):
     report = (await run(config(server, "conference", 4, 1.0, sessions=2, procs=2))).report
@@ -380,6 +383,7 @@ def threaded_server(tmp_path):
     loop.close()
 
 
+@pytest.mark.slow
 def test_cli_json_plot_and_exit_codes(threaded_server, tmp_path, capsys):
     from lattice_cli import main
 

@@ -90,6 +90,7 @@ def test_tessellate_writes_a_closed_triangle_mesh(jaw_obj, tmp_path, capsys):
     assert np.all(tri.vertices >= lo - slack) and np.all(tri.vertices <= hi + slack)
 
 
+@pytest.mark.slow
 def test_demo_writes_ply_and_png(tmp_path, capsys):
     assert main(["demo", "--out-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out

@@ -49,6 +49,7 @@ def _random_mesh(rng, n_faces=300):
     return corners.reshape(-1, 3), np.arange(3 * n_faces).reshape(-1, 3)
 
 
+@pytest.mark.slow
 def test_random_triangle_soup_matches_brute_force():
     rng = np.random.default_rng(7)
     vertices, faces = _random_mesh(rng)
@@ -65,6 +66,7 @@ def test_random_triangle_soup_matches_brute_force():
     assert np.all(dist[-50:] < 1e-12)  # the mesh's own vertices are on it
 
 
+@pytest.mark.slow
 def test_sphere_points_inside_outside_and_at_the_centre():
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
     rng = np.random.default_rng(3)

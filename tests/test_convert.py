@@ -32,6 +32,7 @@ def torus():
     return np.asarray(t.vertices), np.asarray(t.faces)
 
 
+@pytest.mark.slow
 def test_sphere_reaches_the_tolerance_and_the_report_matches_the_file(sphere):
     result = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
     rep = result.report
@@ -48,6 +49,7 @@ def test_sphere_reaches_the_tolerance_and_the_report_matches_the_file(sphere):
     assert loose.reached and loose.bytes <= rep.bytes
 
 
+@pytest.mark.slow
 def test_the_grid_coarsens_while_the_measured_rms_holds(sphere, monkeypatch):
     coarsened = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
     monkeypatch.setattr(convert_module, "GRID_STEPS", 0)  # the proxy's grid alone
@@ -130,6 +132,7 @@ def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, 
     assert fixed.report.sharpened == (fixed.mesh.vertex_weights < 1).sum() > 0
 
 
+@pytest.mark.slow
 def test_torus_at_a_fixed_face_count(torus):
     mesh = convert(*torus, max_faces=120)
     tri_count = sum(len(f) - 2 for f in mesh.faces)
@@ -137,6 +140,7 @@ def test_torus_at_a_fixed_face_count(torus):
     assert mesh.topology.genus() == 1
 
 
+@pytest.mark.slow
 def test_bumpy_genus_two_reaches_the_tolerance():
     v, f = genus_two()
     result = convert_with_report(v, f, tolerance=2e-3, n_samples=20_000)
@@ -187,6 +191,7 @@ def test_sharp_edges_of_a_box_lie_on_its_twelve_edges():
     assert on_two_faces.all()
 
 
+@pytest.mark.slow
 def test_soup_and_non_manifold_input_are_repaired_and_reported(sphere):
     v, f = sphere
     soup_v = v[f].reshape(-1, 3)
@@ -264,6 +269,7 @@ def test_read_dense_formats_and_unreadable_files(tmp_path, torus):
         read_dense(tmp_path / "missing.stl")
 
 
+@pytest.mark.slow
 def test_cli_convert_writes_the_file_and_reports_json(tmp_path, torus, capsys):
     src = tmp_path / "torus.stl"
     trimesh.Trimesh(*torus, process=False).export(src)

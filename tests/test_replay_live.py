@@ -189,6 +189,7 @@ async def test_replay_http_api(tmp_path, lrec):
         await running.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_lattice_replay_serve(tmp_path, lrec):
     path = tmp_path / "talk.lrec"

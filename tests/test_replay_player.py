@@ -273,6 +273,7 @@ def test_session_client_needs_a_url_or_a_feed(recording):
         SessionClient("http://127.0.0.1:1", "t", feed=PlayerFeed(Player(recording)))
 
 
+@pytest.mark.slow
 def test_screenshot_of_a_recording(tmp_path, capsys):
     from lattice_cli import main
 

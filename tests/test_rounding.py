@@ -73,6 +73,7 @@ def test_regular_region_is_the_biquadratic_bspline():
     assert np.abs(gregory_points - expected).max() <= 1e-12 * mesh.diagonal
 
 
+@pytest.mark.slow
 def test_regular_region_matches_refined_limit_points():
     mesh = shapes.jittered(shapes.torus(8, 6), 0.05)
     vertices, faces = mesh.vertices, [f.tolist() for f in mesh.faces]
@@ -216,6 +217,7 @@ def _refined_limit_samples(surface: lc.LatticeSurface, extra_levels: int):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(DS_DEVIATION))
 def test_deviation_from_doo_sabin_limit(name):
     mesh = ALL[name]()
@@ -574,6 +576,7 @@ def _corners_collapsed() -> lc.LatticeMesh:
     [_sharp_rim_prism, _corners_collapsed, shapes.open_box, shapes.torus_triangles],
     ids=["sharp rim prism", "collapsed corners", "open box", "torus with triangles"],
 )
+@pytest.mark.slow
 def test_single_precision_tessellation_matches_the_reference(make):
     # The float32 path has its own frame tests (per-patch bounds in single precision); it
     # must settle the same degenerate, crease and boundary frames as the reference does.

@@ -843,4 +843,4 @@ class ReplayMachine(RuleBasedStateMachine):
 ReplayMachine.TestCase.settings = settings(
     max_examples=25, stateful_step_count=25, derandomize=True, deadline=None
 )
-TestReplay = ReplayMachine.TestCase
+TestReplay = pytest.mark.slow(ReplayMachine.TestCase)

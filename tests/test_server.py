@@ -818,6 +818,7 @@ async def _spawn(data: Path) -> tuple[asyncio.subprocess.Process, str]:
     return proc, line.split("listening on ")[1].split()[0]
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_sigkill_during_burst_keeps_every_acked_op(tmp_path):
     data = tmp_path / "data"

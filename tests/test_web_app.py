@@ -26,7 +26,7 @@ from session.demo import setup_demo
 from session.server import ServerConfig, start_server
 from session.web import CONTENT_SECURITY_POLICY
 
-pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
+pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.asyncio(loop_scope="session")]
 
 XSS = "<img src=x onerror=alert(1)>"
 BACKGROUND = np.array([0x20, 0x24, 0x2B])

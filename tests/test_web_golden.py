@@ -47,6 +47,7 @@ def test_golden_manifest_covers_the_zoo(golden_dir):
         assert all(level["n_triangles"] > 0 for level in model["levels"])
 
 
+@pytest.mark.slow
 def test_node_port_matches_golden(golden_dir):
     node = node_executable()
     if node is None:
@@ -70,6 +71,7 @@ def test_node_port_matches_golden(golden_dir):
         ]
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 @pytest.mark.asyncio(loop_scope="session")
 async def test_chromium_port_matches_golden(browser, golden_dir):

@@ -251,6 +251,7 @@ SETTLED = (
 )
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 @pytest.mark.asyncio(loop_scope="session")
 async def test_host_scrubs_and_both_pages_show_the_recorded_moment(replay_session):
