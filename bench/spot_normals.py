@@ -1,15 +1,16 @@
-"""Normals on the spot control mesh: the design note's construction against the Doo-Sabin limit,
-and against the best face points its boundary curves allow.
+"""Normals on the spot control mesh: the construction of docs/rounding.md against the Doo-Sabin
+limit, and against the best face points its boundary curves allow.
 
-The design note's test 4 accepts a normal deviation of at most 5 degrees from the Doo-Sabin
+Test 4 of docs/rounding.md §7 accepts a normal deviation of at most 5 degrees from the Doo-Sabin
 limit; on the spot control mesh the construction reaches about 15.8 degrees on a few sub-patches
 near sharp corners with short edges. This study asks which part of the construction limits it.
-For each of the worst sub-patches it keeps the 12 boundary points (the shared curves, design note
-2.4) and fits the 8 face points by least squares to the exact limit samples that project onto
-the patch: positions plus a tangency term ``mu * ((du . n)^2 + (dv . n)^2)`` with the exact limit
-normal n. That patch is free of the G1 conditions its neighbours impose, so it is at least as
-good as any face-point rule could be. If it still misses 5 degrees, the shared curves (their
-mode-1 corner handles) are what limits the normals, and meeting the bound means changing them.
+For each of the worst sub-patches it keeps the 12 boundary points (the shared curves,
+docs/rounding.md §3.5) and fits the 8 face points by least squares to the exact limit samples that
+project onto the patch: positions plus a tangency term ``mu * ((du . n)^2 + (dv . n)^2)`` with the
+exact limit normal n. That patch is free of the G1 conditions its neighbours impose, so it is at
+least as good as any face-point rule could be. If it still misses 5 degrees, the shared curves
+(their mode-1 corner handles) are what limits the normals, and meeting the bound means changing
+them.
 
 Last, the other way out, refining before rounding: the construction on the lattice after one
 and after two plain Doo-Sabin steps, against the same limit samples. Spot's weights are all 1,
@@ -38,7 +39,7 @@ DATA = Path(
     os.environ.get("LATTICE_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
 )
 BOUND_DEG = 5.0
-EXTRA_LEVELS = 4  # M1 plus four plain Doo-Sabin steps: level 5, as the design note asks
+EXTRA_LEVELS = 4  # M1 plus four plain Doo-Sabin steps: level 5, as test 4 asks
 TANGENCY_WEIGHTS = (0.1, 1.0, 10.0)
 FACE_POINT_SLOTS = [5, 6, 9, 10, 16, 17, 18, 19]
 

@@ -2,12 +2,12 @@
 
 * :func:`sharp_edges` finds the dense mesh's edges whose dihedral angle exceeds a threshold.
 * :func:`crease_weights` maps them onto a coarse lattice: a lattice edge becomes a crease
-  (edge weight 0, design note 2.7) when its chord runs along dense sharp edges for most of its
+  (edge weight 0, docs/rounding.md §3.8) when its chord runs along dense sharp edges for most of its
   length and the lattice itself folds there. Isolated crease edges (whose chain has one edge
   only) are dropped: they come from noise, and a dart on its own does not help the fit.
 * :func:`merge_quads` pairs triangles into quads where the pair is nearly planar and the quad
-  nearly rectangular, so that more sub-patches are regular biquadratic pieces (design note 4,
-  last paragraph) and the connectivity costs fewer bytes.
+  nearly rectangular, so that more sub-patches are regular biquadratic pieces (docs/rounding.md
+  §5, last sentence) and the connectivity costs fewer bytes.
 """
 
 from __future__ import annotations

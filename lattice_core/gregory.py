@@ -1,11 +1,11 @@
 """Bicubic Gregory patch basis (20 control points) with analytic first derivatives.
 
-Control-point slots of one sub-patch (design note 1.2): slot ``4 * j + i`` holds the Bezier point
-b_ij of the 4x4 net; the four inner slots (1,1), (2,1), (2,2), (1,2) hold the face points that
+Control-point slots of one sub-patch (docs/rounding.md §2.2): slot ``4 * j + i`` holds the Bezier
+point b_ij of the 4x4 net; the four inner slots (1,1), (2,1), (2,2), (1,2) hold the face points that
 belong to the v = 0 / v = 0 / v = 1 / v = 1 boundaries (f00_v, f30_v, f33_v, f03_v), and slots
-16..19 hold their partners on the u boundaries (f00_u, f30_u, f33_u, f03_u). Each inner Bezier
-point is the rational blend of its two face points, so the basis depends on (u, v) only: the same
-(S, 20) matrices serve every sub-patch of every mesh.
+16..19 hold their partners on the u boundaries (f00_u, f30_u, f33_u, f03_u). Each inner Bezier point
+is the rational blend of its two face points, so the basis depends on (u, v) only: the same (S, 20)
+matrices serve every sub-patch of every mesh.
 """
 
 from __future__ import annotations

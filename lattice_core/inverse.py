@@ -1,4 +1,4 @@
-"""Inverse rounding (design note 3.1): lattice vertices from wanted surface points P0."""
+"""Inverse rounding (docs/rounding.md §4.1): lattice vertices from wanted surface points P0."""
 
 from __future__ import annotations
 

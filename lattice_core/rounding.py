@@ -1,6 +1,6 @@
 """Rounding: the linear construction from a Lattice mesh to Gregory sub-patch control points.
 
-This is section 2 of ``lattice-surface.md``: one Doo-Sabin corner-point step with rounding weights
+This is docs/rounding.md §3: one Doo-Sabin corner-point step with rounding weights
 (the refined mesh "M1"), a ghost ring on M1's boundary, exact Doo-Sabin limit points and tangent
 planes at M1 face centroids, one shared cubic per M1 edge, and one bicubic Gregory sub-patch per
 non-ghost M1 vertex with the Loop-Schaefer-Ni-Castano G1 face points.
@@ -124,7 +124,7 @@ def _without_round_off(matrix: sp.spmatrix) -> sp.csr_matrix:
 
 
 def ds_alpha(n: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Doo-Sabin mask alpha^(n)_k (design note 1.1)."""
+    """Doo-Sabin mask alpha^(n)_k (docs/rounding.md §2.1)."""
     n = np.asarray(n, dtype=np.float64)
     return np.where(
         k == 0, 0.25 + 5.0 / (4.0 * n), (3.0 + 2.0 * np.cos(2 * np.pi * k / n)) / (4 * n)
@@ -246,7 +246,8 @@ def build_stencil(mesh: LatticeMesh) -> RoundingStencil:
     control_over_m1 = _without_round_off(distinct_m1 @ face_data)
     centroid = over_lattice[:F1]
 
-    # Where lattice vertices land (2.6): V-face centroid, or the crease/boundary point.
+    # Where lattice vertices land (docs/rounding.md §3.7): V-face centroid, or the crease or
+    # boundary point.
     vertex_point = _vertex_point_rows(
         top, vface_ids, sector_vertex, sector_open, real, bnd, centroid
     )
@@ -474,7 +475,7 @@ def _patch_controls(m1: Topology, c0: np.ndarray):
 
 
 def _vertex_point_rows(top, vface_ids, sector_vertex, sector_open, m1_real, bnd, centroid):
-    """R: P0 of each lattice vertex as a row over lattice vertices (design note 2.6).
+    """R: P0 of each lattice vertex as a row over lattice vertices (docs/rounding.md §3.7).
 
     An uncut vertex lands on its V-face centroid; a boundary, crease or corner vertex on the
     ghost centroid across the closing edge of its (first) open V-face, the midpoint of its two

@@ -1,7 +1,7 @@
 """QEM edge-collapse simplification whose quadrics are evaluated at rounded surface points.
 
 Garland and Heckbert, "Surface simplification using quadric error metrics" (SIGGRAPH 1997),
-with the Lattice twist of design note section 4 (after Takeuchi et al.'s Loop-limit variant):
+with the Lattice twist of docs/rounding.md §5 (after Takeuchi et al.'s Loop-limit variant):
 the point that must sit on the data is the *surface point* P0 of the merged vertex, not its
 control vertex. For a triangle star at full weight P0 = r x + s with r = 2/3 and
 s = (1/(3k)) * (sum of the k neighbours' control positions); on a boundary r = 3/4 and
@@ -179,7 +179,7 @@ def boundary_quadrics(vertices: np.ndarray, faces: np.ndarray, weight: float) ->
 
 
 def triangle_vertex_point_matrix(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """R with P0 = R @ X for an all-triangle lattice at full weights (design note 2.6).
+    """R with P0 = R @ X for an all-triangle lattice at full weights (docs/rounding.md §3.7).
 
     Interior vertex: 2/3 x_v + (1/(3k)) sum of its k neighbours. Boundary vertex:
     3/4 x_v + 1/8 (x_prev + x_next) along the boundary.

@@ -1,4 +1,4 @@
-"""The design note's test plan (lattice-surface.md section 5), tests 1-11, with its tolerances."""
+"""The test plan of docs/rounding.md §7, tests 1-11, with its tolerances."""
 
 from __future__ import annotations
 
@@ -195,7 +195,7 @@ DS_DEVIATION = {
     "open_box": (4, 1.190e-3, 1.79),  # 1.18e-3 / 1.8
     "open_grid_5x5": (4, 3.041e-5, 0.28),  # 2.4e-5 / 0.4
     "icosahedron_with_hole": (4, 4.403e-4, 4.04),  # 3.9e-4 / 3.2
-    # Inherent to the note's construction, not a bug (checked against an independent rebuild of
+    # Inherent to the construction, not a bug (checked against an independent rebuild of
     # the control points and a level-8 DS reference): at sharp corners with short edges, V-faces
     # are strongly non-planar (mode-2 Fourier content ~0.5 of mode 1), which the Gregory
     # boundary cubics see only through their mode-1 handles. Worst: the curve from the E-face
