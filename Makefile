@@ -2,7 +2,7 @@
 #   make test    venv + editable install (.[test]) + web client build + lint + pytest (what CI runs)
 #   make test-fast   pytest without the tests marked slow (the edit-test loop; no lint, no web build)
 #   make demo    start the session server with the demo session and print its links
-#   make lint    ruff check + ruff format --check
+#   make lint    ruff check + ruff format --check + mypy (the packages in pyproject's [tool.mypy])
 #   make format  ruff format + ruff check --fix
 #   make bench   run every bench/*.py script
 
@@ -32,6 +32,7 @@ demo: install web
 lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 format: install
 	$(VENV)/bin/ruff format .

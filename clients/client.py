@@ -525,7 +525,7 @@ class SessionClient:
             self._emit("error", code, message, frame)
             self._changed.set()
         elif kind == "pong":
-            future = self._pings.pop(frame.get("id"), None)
+            future = self._pings.pop(frame.get("id", -1), None)
             if future is not None and not future.done():
                 future.set_result((frame.get("ct"), frame["st"], self.clock.now()))
 

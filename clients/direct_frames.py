@@ -89,7 +89,7 @@ class DirectFrames:
                 cls._unavailable = True
                 return None
 
-            class Sink(WebSocketDataQueue):  # type: ignore[misc, valid-type]
+            class Sink(WebSocketDataQueue):
                 def __init__(self, protocol: Any, queue: Any) -> None:
                     super().__init__(protocol, 2**16, loop=asyncio.get_running_loop())
                     self.queue = queue

@@ -19,6 +19,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -67,7 +68,7 @@ class SceneView:
 
     def __init__(self, plotter) -> None:
         self.plotter = plotter
-        self._nodes: dict[str, tuple[object, object]] = {}  # id -> (TriangleMesh, actor)
+        self._nodes: dict[str, tuple[Any, Any]] = {}  # id -> (TriangleMesh, pyvista actor)
         self._overlay: list = []
         self._overlay_key: tuple | None = None
 
@@ -132,8 +133,8 @@ class SceneView:
         for inc in scene.incisions.values():
             if inc.node not in bases:
                 continue
-            patch, u, v = (np.array(c) for c in zip(*inc.points, strict=True))
-            p, _ = round_mesh(bases[inc.node]).evaluate(patch, u, v)
+            patches, us, vs = (np.array(c) for c in zip(*inc.points, strict=True))
+            p, _ = round_mesh(bases[inc.node]).evaluate(patches, us, vs)
             world = _world(scene, inc.node, p, server_time)
             if inc.closed:
                 world = np.vstack([world, world[:1]])

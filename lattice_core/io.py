@@ -24,7 +24,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -44,8 +44,11 @@ __all__ = [
 class TriangleMeshLike(Protocol):
     """Anything with (N, 3) ``vertices`` and (T, 3) ``faces``; ``normals`` (N, 3) is optional."""
 
-    vertices: np.ndarray
-    faces: np.ndarray
+    @property
+    def vertices(self) -> np.ndarray: ...
+
+    @property
+    def faces(self) -> np.ndarray: ...
 
 
 Csr = tuple[np.ndarray, np.ndarray]
@@ -184,8 +187,8 @@ def _read_obj(path: Path) -> tuple[np.ndarray, Csr]:
     face_sizes: list[int] = []
     face_lines: list[int] = []
     face_base: list[int] = []  # vertices defined before the face, for negative indices
-    for lineno, raw in enumerate(_read_text(path).splitlines(), 1):
-        parts = _strip_comment(raw).split()
+    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
+        parts = _strip_comment(line).split()
         if not parts:
             continue
         key = parts[0]
@@ -376,11 +379,10 @@ def _read_ply_header(path: Path, data: bytes) -> tuple[str | None, list[_PlyElem
             if not elements:
                 raise MeshFileError(path, "property before any element", lineno)
             if len(parts) == 5 and parts[1] == "list":
-                prop = _PlyProperty(
-                    parts[4], _ply_type(path, parts[3], lineno), _ply_type(path, parts[2], lineno)
-                )
-                if prop.count_type[0] == "f":
+                count_type = _ply_type(path, parts[2], lineno)
+                if count_type[0] == "f":
                     raise MeshFileError(path, "list count type must be an integer", lineno)
+                prop = _PlyProperty(parts[4], _ply_type(path, parts[3], lineno), count_type)
             elif len(parts) == 3:
                 prop = _PlyProperty(parts[2], _ply_type(path, parts[1], lineno))
             else:
@@ -451,13 +453,13 @@ def _ply_ascii_body(
     elements: list[_PlyElement],
     header_lines: int,
     wanted: tuple[_PlyElement, ...],
-) -> dict[tuple[str, str], object]:
+) -> dict[tuple[str, str], Any]:
     rows = [
         (lineno, parts)
         for lineno, raw in enumerate(body.decode("utf-8", errors="replace").splitlines(), 1)
         if (parts := raw.split())
     ]
-    columns: dict[tuple[str, str], object] = {}
+    columns: dict[tuple[str, str], Any] = {}
     cursor = 0
     for element in elements:
         chunk = rows[cursor : cursor + element.count]
@@ -530,8 +532,8 @@ def _ply_binary_body(
     order: str,
     elements: list[_PlyElement],
     wanted: tuple[_PlyElement, ...],
-) -> dict[tuple[str, str], object]:
-    columns: dict[tuple[str, str], object] = {}
+) -> dict[tuple[str, str], Any]:
+    columns: dict[tuple[str, str], Any] = {}
     for element in elements:
         if all(p.count_type is None for p in element.props):
             dtype = np.dtype([(f"p{i}", order + p.type) for i, p in enumerate(element.props)])
@@ -564,7 +566,8 @@ def _ply_binary_lists(
         return offset, {p.name: empty for p in element.props if p.count_type is not None}
     # Fast path: when every row repeats the first row's list lengths (all triangles, all quads)
     # the element is a fixed-size record and numpy reads it in one go.
-    fields, pos = [], offset
+    fields: list[tuple[Any, ...]] = []
+    pos = offset
     for i, prop in enumerate(element.props):
         if prop.count_type is None:
             fields.append((f"p{i}", order + prop.type))
@@ -602,10 +605,10 @@ def _ply_binary_lists_slow(
     path: Path, data: bytes, offset: int, order: str, element: _PlyElement
 ) -> tuple[int, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """Row-by-row reading for lists of varying length (mixed polygon meshes, usually small)."""
-    plan = []
+    plan: list[tuple[struct.Struct | None, np.dtype, int, str]] = []
     for prop in element.props:
         if prop.count_type is None:
-            plan.append((None, None, np.dtype(prop.type).itemsize, prop.name))
+            plan.append((None, np.dtype(prop.type), np.dtype(prop.type).itemsize, prop.name))
         else:
             code = order + np.dtype(prop.count_type).char
             plan.append((struct.Struct(code), np.dtype(order + prop.type), 0, prop.name))
@@ -635,7 +638,7 @@ def _ply_binary_lists_slow(
             raise MeshFileError(
                 path, f"file ends inside element '{element.name}' row {row} (byte {size_of})"
             )
-    lists = {}
+    lists: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for counter, item, _, name in plan:
         if counter is None:
             continue

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
@@ -175,7 +176,7 @@ class LatticeSurface:
         return self._cached.plan(n)
 
     # -- tessellation ---------------------------------------------------------------------------
-    def tessellate(self, n: int, *, dtype: type = np.float64) -> TriangleMesh:
+    def tessellate(self, n: int, *, dtype: npt.DTypeLike = np.float64) -> TriangleMesh:
         """Watertight triangle mesh at tessellation number n >= 1 (2 n^2 triangles per patch).
 
         ``dtype=np.float32`` computes and returns single precision (1.4-2x faster, ~1e-7
@@ -191,18 +192,18 @@ class LatticeSurface:
         from lattice_core import kernels
 
         plan = self.plan(n)
-        dtype = np.dtype(dtype)
-        rim_basis, inner_basis = plan.bases_as(dtype)
-        control = self._control_by_patch(dtype)
+        real = np.dtype(dtype)
+        rim_basis, inner_basis = plan.bases_as(real)
+        control = self._control_by_patch(real)
         P = self.n_patches
         floor = _FRAME_FLOOR * self.mesh.diagonal
         # Below this |du x dv|^2 against the frame's size^4, the normal is round-off: a
         # degenerate frame (single precision leaves directions up to ~1e-4 of it).
-        threshold = 1e-16 if dtype == np.float64 else 1e-7
-        usable_limit, weak_limit = np.empty(P, dtype=dtype), np.empty(P, dtype=dtype)
-        one = dtype.type(1)
+        threshold = 1e-16 if real == np.float64 else 1e-7
+        usable_limit, weak_limit = np.empty(P, dtype=real), np.empty(P, dtype=real)
+        one = real.type(1)
         kernels.frame_limits(control, _CORNER_SLOTS, threshold, floor, usable_limit, weak_limit)
-        points = np.empty((len(plan.weld), 3), dtype=dtype)
+        points = np.empty((len(plan.weld), 3), dtype=real)
         normals = np.empty_like(points)
         usable = np.empty(len(plan.weld), dtype=bool)
         n_rim = plan.n_rim
@@ -228,7 +229,7 @@ class LatticeSurface:
         # whose products stay in cache.
         K = inner_basis.shape[1] // 3
         chunk = max(1, min(P, _INNER_CHUNK_SAMPLES // max(K, 1)))
-        grid = np.empty((3 * chunk, 3 * K), dtype=dtype)
+        grid = np.empty((3 * chunk, 3 * K), dtype=real)
         inner_points = points[n_rim:].reshape(P, -1, 3)
         inner_normals = normals[n_rim:].reshape(P, -1, 3)
         inner_usable = usable[n_rim:].reshape(P, -1)
@@ -245,8 +246,8 @@ class LatticeSurface:
                 one,
             )
 
-        # At a sub-patch corner du x dv is parallel to the exact M1-face normal (design note
-        # 2.3); where the frame is weak or degenerate there, take the exact normal instead.
+        # At a sub-patch corner du x dv is parallel to the exact M1-face normal (docs/rounding.md
+        # §3.4); where the frame is weak or degenerate there, take the exact normal instead.
         corner_weak = weak[plan.corner_rows]
         if corner_weak.any():
             rows, faces = plan.corner_rows[corner_weak], plan.corner_faces[corner_weak]
@@ -254,21 +255,21 @@ class LatticeSurface:
             t2 = self.stencil.fourier_sin[faces] @ self.mesh.vertices
             exact = np.cross(t1, t2)
             good = _nondegenerate(exact, t1, t2, floor)
-            normals[rows[good]] = _unit(exact[good]).astype(dtype)
+            normals[rows[good]] = _unit(exact[good]).astype(real)
             usable[rows[good]] = True
         bad = np.flatnonzero(~usable)
         if len(bad):
             u, v = gregory.grid(plan.n)
             s = plan.home_sample[bad]
             normals[bad] = _unit(self._offset_normals(plan.home_patch[bad], u[s], v[s])).astype(
-                dtype
+                real
             )
         if plan.rim_weld_matrix is None:
             vertices, welded = points, normals
         else:
             # Only rim vertices merge; the inner block is copied across as it is.
             rim_w = plan.n_rim_welded
-            vertices = np.empty((plan.n_welded, 3), dtype=dtype)
+            vertices = np.empty((plan.n_welded, 3), dtype=real)
             vertices[plan.weld[: plan.n_rim]] = points[: plan.n_rim]
             vertices[rim_w:] = points[plan.n_rim :]
             welded = np.empty_like(vertices)
@@ -337,7 +338,8 @@ class LatticeSurface:
         return points, _unit(normals)
 
     def _offset_normals(self, patch, u, v, step: float = 1e-3) -> np.ndarray:
-        """Normals a small step toward the patch centre, where du x dv vanishes (note 2.5)."""
+        """Normals a small step toward the patch centre, where du x dv vanishes
+        (docs/rounding.md §3.6)."""
         du_, dv_ = 0.5 - u, 0.5 - v
         length = np.hypot(du_, dv_)
         length = np.where(length > 0, length, 1.0)

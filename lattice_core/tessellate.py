@@ -1,9 +1,9 @@
 """Index-shared tessellation plans: which sub-patch sample becomes which output vertex.
 
 A plan depends only on the rounding stencil (topology and weights) and the tessellation number n,
-never on positions, so it is built once and reused for every frame. Output vertices are keyed as
-in design note 2.8: sub-patch corners by their M1 face, side samples by (M1 edge, index counted from
-the lower-id end face), inner samples by (patch, i, j). Two keyings are built:
+never on positions, so it is built once and reused for every frame. Output vertices are keyed
+as in docs/rounding.md §3.9: sub-patch corners by their M1 face, side samples by (M1 edge, index
+counted from the lower-id end face), inner samples by (patch, i, j). Two keyings are built:
 
 * the *split* keying, where the two sheets of a crease have their own vertices (for rendering
   with the normal jump), and
@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 
 from lattice_core import gregory
@@ -70,7 +71,7 @@ class TessellationPlan:
     corner_rows: np.ndarray
     corner_faces: np.ndarray
 
-    def bases_as(self, dtype: type) -> tuple[np.ndarray, np.ndarray]:
+    def bases_as(self, dtype: npt.DTypeLike) -> tuple[np.ndarray, np.ndarray]:
         """(rim_basis, inner_basis) in ``dtype`` (float64 as built; others converted once)."""
         if np.dtype(dtype) == self.rim_basis.dtype:
             return self.rim_basis, self.inner_basis

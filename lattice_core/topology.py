@@ -6,7 +6,7 @@ boundary flags). It is built once by :func:`build_topology`, which checks everyt
 :class:`LatticeMeshError` naming the offending face, edge or vertex. Positions are not part of it,
 so a presenter dragging vertices never rebuilds it.
 
-Half-edge conventions (as in the design note, section 2): half-edge ``h`` of face ``f`` at corner
+Half-edge conventions (as in docs/rounding.md §3.1): half-edge ``h`` of face ``f`` at corner
 ``i`` runs ``f[i] -> f[i+1]``; ``next``/``prev`` stay in the face; ``twin`` is the opposite
 half-edge in the neighbouring face, ``-1`` on a boundary.
 """
@@ -145,14 +145,16 @@ class Topology:
         boundary = np.flatnonzero(self.he_twin < 0)
         if len(boundary) == 0:
             return []
-        next_boundary = {}
-        for h in boundary:
-            next_boundary[int(self.he_src[h])] = int(h)
-        loops, seen = [], set()
+        next_boundary: dict[int, int] = {}
+        for edge in boundary:
+            next_boundary[int(self.he_src[edge])] = int(edge)
+        loops: list[np.ndarray] = []
+        seen: set[int] = set()
         for start in boundary:
             if int(start) in seen:
                 continue
-            loop, h = [], int(start)
+            loop: list[int] = []
+            h = int(start)
             while h not in seen:
                 seen.add(h)
                 loop.append(int(self.he_src[h]))

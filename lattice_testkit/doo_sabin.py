@@ -34,12 +34,12 @@ def subdivide(vertices: np.ndarray, faces: list[list[int]]) -> tuple[np.ndarray,
     new_faces = [[corner[(f, v)] for v in face] for f, face in enumerate(faces)]
     directed: dict[tuple[int, int], int] = {}
     for f, face in enumerate(faces):
-        for i, a in enumerate(face):
-            directed[(a, face[(i + 1) % len(face)])] = f
-    for (a, b), f in directed.items():
-        g = directed.get((b, a))
-        if g is not None and a < b:
-            new_faces.append([corner[(f, b)], corner[(f, a)], corner[(g, a)], corner[(g, b)]])
+        for i, u in enumerate(face):
+            directed[(u, face[(i + 1) % len(face)])] = f
+    for (u, w), f in directed.items():
+        g = directed.get((w, u))
+        if g is not None and u < w:
+            new_faces.append([corner[(f, w)], corner[(f, u)], corner[(g, u)], corner[(g, w)]])
     # V-faces: walk ccw around interior vertices (successor crosses the incoming edge).
     incoming: dict[int, list[int]] = {}
     for f, face in enumerate(faces):
@@ -47,15 +47,16 @@ def subdivide(vertices: np.ndarray, faces: list[list[int]]) -> tuple[np.ndarray,
             incoming.setdefault(v, []).append(f)
     for v, around in incoming.items():
         start = around[0]
-        fan, f = [], start
-        while True:
-            fan.append(f)
-            face = faces[f]
+        fan: list[int] = []
+        at: int | None = start
+        while at is not None:
+            fan.append(at)
+            face = faces[at]
             prev = face[face.index(v) - 1]
-            f = directed.get((v, prev))
-            if f is None or f == start:
+            at = directed.get((v, prev))
+            if at == start:
                 break
-        if f == start:
+        if at == start:
             new_faces.append([corner[(g, v)] for g in fan])
     return np.array(points), new_faces
 
@@ -69,8 +70,8 @@ def face_centroids_and_normals(vertices: np.ndarray, faces: list[list[int]]):
         t = 2 * np.pi * np.arange(k) / k
         cen.append(y.mean(axis=0))
         nrm.append(np.cross(np.cos(t) @ y, np.sin(t) @ y))
-    nrm = np.array(nrm)
-    return np.array(cen), nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    normals = np.array(nrm)
+    return np.array(cen), normals / np.linalg.norm(normals, axis=1, keepdims=True)
 
 
 def interior_limit_samples(vertices: np.ndarray, faces: list[list[int]], levels: int):

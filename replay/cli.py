@@ -28,7 +28,7 @@ from replay.format import Recording, RecordingError
 from replay.recorder import DEFAULT_KEYFRAME_OPS, DEFAULT_KEYFRAME_SECONDS, RecordingSummary
 
 
-def _fail(command: str, exc: BaseException) -> int:
+def _fail(command: str, exc: BaseException | str) -> int:
     print(f"lattice {command}: error: {exc}", file=sys.stderr)
     return 2
 

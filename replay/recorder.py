@@ -288,7 +288,7 @@ async def export_data_dir(
         )
     finally:
         await store.close()
-    atomic_write(out, buffer.getbuffer())
+    atomic_write(out, buffer.getvalue())
     return summary
 
 

@@ -90,7 +90,7 @@ class Bot:
         ct = frame.get("ct")
         if isinstance(ct, float):
             apart = self.run.apart_senders
-            name = apart.get(frame.get("by"), self.fanout) if apart else self.fanout
+            name = apart.get(frame.get("by", ""), self.fanout) if apart else self.fanout
             self.metrics.record(name, CLOCK.now() - ct)
 
     @property

@@ -226,7 +226,7 @@ class _Agent:
         loop = asyncio.get_running_loop()
         lock = threading.Lock()
 
-        def answer(ident: int, task: asyncio.Task) -> None:
+        def answer(ident: int, task: asyncio.Future) -> None:
             if task.cancelled():
                 reply = (ident, False, "cancelled")
             elif task.exception() is not None:

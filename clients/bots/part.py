@@ -168,9 +168,10 @@ class Part:
     def _phase(self) -> str:
         if self.phase == "settle":
             return "settle"
-        if any(run.deadline is None for run in self.runs):
+        deadlines = [run.deadline for run in self.runs]
+        if None in deadlines:
             return "join"
-        return "load" if CLOCK.now() < max(run.deadline for run in self.runs) else "settle"
+        return "load" if CLOCK.now() < max(d for d in deadlines if d is not None) else "settle"
 
     async def settle(self) -> None:
         """Await acks, then compare every bot's scene hash with the server's."""
@@ -188,7 +189,9 @@ class Part:
             self.converged = {run.session: r for run, r in zip(self.runs, results, strict=True)}
 
     def _timeout_for(self, run: SessionRun) -> float:
-        slow = any(b.fanout == "slow_fanout" for b in [*run.bots, *run.isolated])
+        slow = any(b.fanout == "slow_fanout" for b in run.bots) or any(
+            b.fanout == "slow_fanout" for b in run.isolated
+        )
         o = self.config.options
         return o.settle_timeout + (o.catchup_timeout if slow else 0.0)
 

@@ -130,6 +130,7 @@ async def annotate(bot: Bot, nodes: list[str], period: float) -> None:
         r = bot.rng.random()
         node = bot.rng.choice(nodes)
         anchor = [node, bot.rng.randrange(_patches(bot, node)), bot.rng.random(), bot.rng.random()]
+        op: dict[str, object]
         if r < 0.3:
             op = {"type": "chat.post", "text": f"bot {bot.index}: message {k}"}
         elif mine and (len(mine) >= KEEP_ANNOTATIONS or r < 0.45):

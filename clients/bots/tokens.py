@@ -54,7 +54,10 @@ class HttpMinter:
         self.url = url.rstrip("/")
         self.bearer = token
         claims = _unverified_claims(token)
-        self.session = claims.get("s")
+        session = claims.get("s")
+        if not isinstance(session, str):
+            raise RunError(f"--token names no session (s={session!r})")
+        self.session: str = session
         self.is_admin = self.session == "*"
         if not self.is_admin and claims.get("r") != "host":
             raise RunError(

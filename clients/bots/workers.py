@@ -88,7 +88,7 @@ async def run_workers(config, sessions, watch: Watch, admin, load_started):
         ev_send.close()
         cmd_recv.close()
         workers.append((proc, ev_recv, cmd_send))
-    watch.bots = CpuSampler([os.getpid(), *(p.pid for p, _, _ in workers)])
+    watch.bots = CpuSampler([os.getpid(), *(p.pid for p, _, _ in workers if p.pid is not None)])
     loop = asyncio.get_running_loop()
     inbox: asyncio.Queue = asyncio.Queue()
 
@@ -103,7 +103,10 @@ async def run_workers(config, sessions, watch: Watch, admin, load_started):
 
     for k, (_, conn, _) in enumerate(workers):
         threading.Thread(target=pump, args=(k, conn), daemon=True).start()
-    joined, settled, results, after = set(), set(), {}, None
+    joined: set[int] = set()
+    settled: set[int] = set()
+    results: dict[int, dict] = {}
+    after: dict | None = None
     try:
         while len(results) < len(workers):
             k, kind, value = await inbox.get()

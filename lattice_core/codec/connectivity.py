@@ -26,7 +26,7 @@ from typing import Protocol
 
 import numpy as np
 
-from lattice_core.codec.errors import MAX_CORNERS, MAX_FACE_SIZE, CodecError
+from lattice_core.codec.errors import MAX_CORNERS, MAX_FACE_SIZE
 from lattice_core.codec.rangecoder import PROB_INIT, RangeDecoder, RangeEncoder, UIntModel
 from lattice_core.topology import Topology
 
@@ -106,7 +106,7 @@ class Traversal:
 
 
 class _Fail(Protocol):
-    def __call__(self, reason: str) -> CodecError: ...
+    def __call__(self, reason: str) -> Exception: ...
 
 
 def traverse(io: SymbolIO, n_vertices: int, n_faces: int, fail: _Fail) -> Traversal:
@@ -247,7 +247,9 @@ class EncoderIO:
             self.next_start += 1
         k = int(self._begin_face(self.next_start, 0))
         _encode_size(self.enc, self.m, ctx, k)
-        for vertex in self._current:
+        corners = self._current
+        assert corners is not None  # set by _begin_face
+        for vertex in corners:
             self._number(vertex)
         return k
 
@@ -266,7 +268,9 @@ class EncoderIO:
     def corner(
         self, i: int, candidates: tuple[int, int], ctx: int, n_decoded: int
     ) -> tuple[int, int]:
-        vertex = self._current[i]
+        corners = self._current
+        assert corners is not None  # set by _begin_face
+        vertex = corners[i]
         vid = int(self.canon[vertex])
         m, enc = self.m, self.enc
         if vid < 0:

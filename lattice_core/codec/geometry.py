@@ -61,9 +61,9 @@ def _neighbour_terms(trav: Traversal) -> tuple[np.ndarray, np.ndarray]:
     indices = np.fromiter(
         (v for f in trav.faces for v in f), dtype=np.int64, count=int(offsets[-1])
     )
-    face = np.repeat(np.arange(len(sizes)), sizes)
-    corner = np.arange(len(indices)) - offsets[face]
-    k = sizes[face]
+    face: np.ndarray = np.repeat(np.arange(len(sizes)), sizes)
+    corner: np.ndarray = np.arange(len(indices)) - offsets[face]
+    k: np.ndarray = sizes[face]
 
     def at(shift: int) -> np.ndarray:
         return indices[offsets[face] + (corner + shift) % k]
@@ -74,9 +74,9 @@ def _neighbour_terms(trav: Traversal) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(keys, kind="stable")
     pos = np.minimum(np.searchsorted(keys[order], y * n_vertices + x), len(keys) - 1)
     twin = np.where(keys[order][pos] == y * n_vertices + x, order[pos], -1)
-    g_face = face[np.maximum(twin, 0)]
-    g_size = sizes[g_face]
-    g_corner = corner[np.maximum(twin, 0)]
+    g_face: np.ndarray = face[np.maximum(twin, 0)]
+    g_size: np.ndarray = sizes[g_face]
+    g_corner: np.ndarray = corner[np.maximum(twin, 0)]
     o_a = indices[offsets[g_face] + (g_corner + 2) % g_size]
     o_b = indices[offsets[g_face] + (g_corner - 1) % g_size]
     quad = (k == 4) & (np.maximum(np.maximum(x, y), w) < v)
@@ -191,6 +191,7 @@ def make_grid(
                 float(np.nextafter(step, np.inf)) if wide else _float32(step * (1 + 1e-7), np.inf)
             )
     else:
+        assert tolerance is not None, "give bits or tolerance"
         step = 2.0 * tolerance / math.sqrt(3.0)
         step = step if wide else _float32(step, -np.inf)
     if not step > 0 or not math.isfinite(step):

@@ -181,6 +181,7 @@ def encode(
     if lossless:
         geometry.encode_lossless(enc, plan, positions[vertex_order])
     else:
+        assert grid is not None  # set with the quantised positions above
         geometry.encode_quantised(enc, plan, positions[vertex_order], grid)
 
     vertex_weights = _stored_weights(mesh.vertex_weights[vertex_order], lossless)

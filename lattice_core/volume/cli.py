@@ -24,7 +24,7 @@ def _triple(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not three comma-separated numbers") from None
     if len(values) != 3:
         raise argparse.ArgumentTypeError(f"{text!r} must be three comma-separated numbers X,Y,Z")
-    return values  # type: ignore[return-value]
+    return values[0], values[1], values[2]
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -34,7 +34,7 @@ def _pair(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not two comma-separated numbers") from None
     if len(values) != 2:
         raise argparse.ArgumentTypeError(f"{text!r} must be CENTER,WIDTH")
-    return values  # type: ignore[return-value]
+    return values[0], values[1]
 
 
 def _add_volume_options(parser: argparse.ArgumentParser) -> None:

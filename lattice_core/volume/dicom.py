@@ -11,9 +11,10 @@ log. Messages name files by the path the caller gave and series by their SeriesN
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,7 +66,7 @@ def read_dicom(
         two slices at the same position; missing slices (unless ``fill_missing``); irregular spacing
         that is not a whole multiple; undecodable pixel data.
     """
-    import pydicom
+    from pydicom import dcmread
     from pydicom.errors import InvalidDicomError
 
     source = Path(source)
@@ -76,7 +77,7 @@ def read_dicom(
         for n, (name, payload) in enumerate(entries):
             report(progress, "read DICOM", n / max(1, len(entries)))
             try:
-                ds = pydicom.dcmread(io.BytesIO(payload()), force=False)
+                ds = dcmread(io.BytesIO(payload()), force=False)
             except (InvalidDicomError, EOFError, OSError, ValueError, TypeError, AttributeError):
                 skipped += 1
                 continue
@@ -96,7 +97,10 @@ def read_dicom(
     return volume
 
 
-def _entries(source: Path, stack: contextlib.ExitStack) -> Iterator[tuple[str, object]]:
+Loader = Callable[[], bytes]
+
+
+def _entries(source: Path, stack: contextlib.ExitStack) -> Iterator[tuple[str, Loader]]:
     """(name, loader) pairs for every candidate file, in a stable order; ``stack`` closes the
     archive once the loaders have run."""
     if source.is_dir():
@@ -109,7 +113,7 @@ def _entries(source: Path, stack: contextlib.ExitStack) -> Iterator[tuple[str, o
             raise VolumeError(f"{source}: unreadable zip archive: {exc}") from exc
         for info in sorted(archive.infolist(), key=lambda i: i.filename):
             if not info.is_dir():
-                yield f"{source}:{info.filename}", (lambda i=info: archive.read(i))
+                yield f"{source}:{info.filename}", functools.partial(archive.read, info)
     elif source.is_file():
         yield str(source), source.read_bytes
     else:

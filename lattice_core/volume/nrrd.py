@@ -20,7 +20,7 @@ import numpy as np
 from lattice_core.atomic import atomic_write
 from lattice_core.volume.data import Volume, VolumeError
 
-_TYPES = {
+_TYPES: dict[np.dtype, tuple[str, ...]] = {
     np.dtype(np.int8): ("signed char", "int8", "int8_t", "char"),
     np.dtype(np.uint8): ("uchar", "unsigned char", "uint8", "uint8_t"),
     np.dtype(np.int16): ("short", "short int", "signed short", "signed short int", "int16",

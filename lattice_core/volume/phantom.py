@@ -18,6 +18,7 @@ their ramps do not mix for voxels up to 3 mm.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,7 +136,7 @@ def head_geometry(seed: int = 0) -> HeadGeometry:
 
 
 def head_phantom(
-    shape: tuple[int, int, int] = (128, 128, 128),
+    shape: Sequence[int] = (128, 128, 128),
     *,
     field_of_view: tuple[float, float, float] = (240.0, 240.0, 240.0),
     center: tuple[float, float, float] = (0.0, 0.0, 0.0),

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import re
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -121,7 +123,8 @@ def read_nifti(path: str | Path) -> Volume:
 
     path = Path(path)
     try:
-        image = nib.load(str(path))
+        # A NIfTI or Analyze image (nibabel types load() as its file-based base class).
+        image: Any = nib.load(str(path))
         data = np.asanyarray(image.dataobj)
     except Exception as exc:  # nibabel raises ImageFileError, ValueError, OSError, zlib errors
         raise VolumeError(f"{path}: cannot read NIfTI/Analyze image: {exc}") from exc
@@ -239,7 +242,7 @@ def read_npy(path: str | Path, *, spacing: tuple[float, float, float] | None) ->
 def read_raw(
     path: str | Path,
     *,
-    shape: tuple[int, int, int] | None,
+    shape: Sequence[int] | None,
     dtype: str | None,
     spacing: tuple[float, float, float] | None,
 ) -> Volume:

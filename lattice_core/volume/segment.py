@@ -101,7 +101,11 @@ def segment(
     """
     if (threshold is None) == (preset is None):
         raise VolumeError("give exactly one of threshold and preset")
-    level = float(threshold) if threshold is not None else preset_level(volume, preset)
+    if threshold is not None:
+        level = float(threshold)
+    else:
+        assert preset is not None  # exactly one of the two is given (checked above)
+        level = preset_level(volume, preset)
     if not np.isfinite(level):
         raise VolumeError(f"threshold={threshold} is not finite")
     report(progress, "segment", 0.0)
@@ -200,8 +204,11 @@ def isosurface_field(volume: Volume, segmentation: Segmentation) -> tuple[np.nda
     """
     mask = segmentation.mask
     level = segmentation.level
-    where = np.argwhere(mask.any(axis=(1, 2))), np.argwhere(mask.any(axis=(0, 2)))
-    where += (np.argwhere(mask.any(axis=(0, 1))),)
+    where = (
+        np.argwhere(mask.any(axis=(1, 2))),
+        np.argwhere(mask.any(axis=(0, 2))),
+        np.argwhere(mask.any(axis=(0, 1))),
+    )
     lo = np.array([max(0, int(w.min()) - 1) for w in where])
     hi = np.array([min(n, int(w.max()) + 2) for w, n in zip(where, mask.shape, strict=True)])
     box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))

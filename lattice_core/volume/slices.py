@@ -115,6 +115,7 @@ def extract_slice(
                 f"(slices from {first:.3f} to {first + (n - 1) * along:.3f} mm)"
             )
         index = int(np.clip(np.rint(continuous), 0, n - 1))
+    assert index is not None  # given, or computed from position_mm above
     if int(index) != index or not 0 <= index < n:
         raise VolumeError(f"index={index} is outside 0..{n - 1} along {_AXIS_NAMES[axis]}")
     index = int(index)

@@ -200,6 +200,7 @@ def _composite(builder: _Builder, s: ContourSlice, ids, members: list[int], slot
                 k = int(np.argmin(dist))
                 if best is None or dist[k] < best[0]:
                     best = (dist[k], t, int(free_t[near[k]]), r, int(free_r[k]))
+        assert best is not None  # tree and rest are non-empty, and every loop has free points
         _, t, pt, r, pr = best
         bridges[t].append((pt, r, pr))
         used.update((int(ids[t][pt]), int(ids[r][pr])))
@@ -256,8 +257,8 @@ def _tile(builder: _Builder, lower: np.ndarray, upper: np.ndarray) -> None:
         is_p = order < n
     else:
         is_p = _checked_path(lower, upper, next_p, next_q)
-    i = np.cumsum(is_p) - is_p
-    j = np.cumsum(~is_p) - ~is_p
+    i: np.ndarray = np.cumsum(is_p) - is_p
+    j: np.ndarray = np.cumsum(~is_p) - ~is_p
     pi, pn = lower[i % n], lower[(i + 1) % n]
     qj, qn = upper[j % m], upper[(j + 1) % m]
     tri = np.where(is_p[:, None], np.column_stack([pi, pn, qj]), np.column_stack([pi, qn, qj]))

@@ -14,7 +14,7 @@ import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 from xml.parsers import expat
 
 from lattice_core.errors import MeshFileError
@@ -112,14 +112,13 @@ def _xml_node(element: ET.Element, scene: Scene, path: Path, lines: dict[int, in
     tag = _local(element.tag)
     line = lines[id(element)]
     if tag == "ProtoDeclare":
-        defaults = {}
+        defaults: dict[str, Any] = {}
         for interface in element:
             if _local(interface.tag) == "ProtoInterface":
                 for f in interface:
-                    if _local(f.tag) == "field" and f.get("name"):
-                        defaults[f.get("name")] = _xml_field_value(
-                            f.get("type", ""), f.get("value", "")
-                        )
+                    name = f.get("name")
+                    if _local(f.tag) == "field" and name:
+                        defaults[name] = _xml_field_value(f.get("type", ""), f.get("value", ""))
         scene.protos[element.get("name", "")] = defaults
         return None
     if tag in ("ROUTE", "ExternProtoDeclare", "IS", "connect", "head", "meta"):
@@ -136,8 +135,9 @@ def _xml_node(element: ET.Element, scene: Scene, path: Path, lines: dict[int, in
                 node.fields[child.get("name", "")] = _split_xml_value(child.get("value", ""))
     else:
         node = Node(tag, line, {k: _split_xml_value(v) for k, v in element.attrib.items()})
-    if element.get("DEF"):
-        scene.defs[element.get("DEF")] = node
+    defined = element.get("DEF")
+    if defined:
+        scene.defs[defined] = node
     for child in element:
         sub = _xml_node(child, scene, path, lines)
         if sub is not None:
@@ -178,8 +178,9 @@ class ClassicParser:
             match = _TOKEN.match(text, pos)
             if match is None:  # only an unterminated string gets here
                 self._fail("unterminated string", pos)
-            if match.lastgroup != "skip":
-                self.tokens.append((match.lastgroup, match.group(), pos))
+            kind = match.lastgroup or ""
+            if kind != "skip":
+                self.tokens.append((kind, match.group(), pos))
             pos = match.end()
         self.i = 0
         self.scene = Scene(roots=[], defs={}, protos={})
@@ -187,7 +188,7 @@ class ClassicParser:
         if not (header.startswith("#VRML V2.0") or header.startswith("#X3D V")):
             self._fail("missing '#VRML V2.0 utf8' or '#X3D V3.x utf8' header", 0)
 
-    def _fail(self, message: str, pos: int | None = None) -> None:
+    def _fail(self, message: str, pos: int | None = None) -> NoReturn:
         if pos is None:
             pos = self.tokens[self.i][2] if self.i < len(self.tokens) else len(self.text)
         raise MeshFileError(self.path, message, self.text.count("\n", 0, pos) + 1)
@@ -218,7 +219,7 @@ class ClassicParser:
         return self.scene
 
     def _statements(self, until: str | None) -> list[Node]:
-        nodes = []
+        nodes: list[Node] = []
         while True:
             token = self._peek()
             if token is None:
@@ -232,7 +233,8 @@ class ClassicParser:
                 nodes.append(node)
 
     def _statement(self) -> Node | None:
-        word = self._peek()[1]
+        word = self._next("a statement")[1]
+        self.i -= 1
         skip = {"PROFILE": 2, "COMPONENT": 2, "META": 3, "UNIT": 4, "ROUTE": 4}
         if word in skip:
             self.i += skip[word]
