@@ -27,8 +27,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lattice_core.volume import head_phantom, read_volume, reconstruct_surface_with_info, write_nrrd
 from lattice_core.volume.reconstruct import (
-    ConversionUnavailable,
-    conversion_function,
     convert_surface,
 )
 
@@ -50,7 +48,7 @@ class Progress:
             print(f"  [{self.label}] {elapsed:6.1f} s  {stage}", file=sys.stderr, flush=True)
 
 
-def run_case(label, path, options, geometry=None, surface_name=None, convert=True) -> dict:
+def run_case(label, path, options, geometry=None, surface_name=None) -> dict:
     progress = Progress(label)
     t0 = time.perf_counter()
     volume = read_volume(path, **options.pop("read", {}))
@@ -69,28 +67,27 @@ def run_case(label, path, options, geometry=None, surface_name=None, convert=Tru
     if geometry is not None:
         d = np.abs(geometry.distance(surface_name, dense.vertices))
         row["dense_err"] = f"{np.sqrt((d**2).mean()) / voxel:.3f}/{d.max() / voxel:.2f}"
-    if convert:
-        t1 = time.perf_counter()
-        try:
-            result = convert_surface(dense, volume, progress=progress)
-        except ValueError as exc:  # LatticeMeshError, CodecError: report the row, keep going
-            row["convert"] = time.perf_counter() - t1
-            row["error"] = f"conversion failed: {exc}"
-            row["total"] = time.perf_counter() - t0
-            return row
-        with tempfile.NamedTemporaryFile(suffix=".lat", delete=False) as fh:
-            fh.write(result.data)
-        os.unlink(fh.name)
+    t1 = time.perf_counter()
+    try:
+        result = convert_surface(dense, volume, progress=progress)
+    except ValueError as exc:  # LatticeMeshError, CodecError: report the row, keep going
         row["convert"] = time.perf_counter() - t1
-        row["bytes"] = len(result.data)
-        row["lat_faces"] = result.mesh.n_faces
-        row["rms_hd"] = f"{result.report.rel_rms * 100:.3f}/{result.report.rel_hausdorff * 100:.3f}"
-        if geometry is not None:
-            from lattice_core import round_mesh
+        row["error"] = f"conversion failed: {exc}"
+        row["total"] = time.perf_counter() - t0
+        return row
+    with tempfile.NamedTemporaryFile(suffix=".lat", delete=False) as fh:
+        fh.write(result.data)
+    os.unlink(fh.name)
+    row["convert"] = time.perf_counter() - t1
+    row["bytes"] = len(result.data)
+    row["lat_faces"] = result.mesh.n_faces
+    row["rms_hd"] = f"{result.report.rel_rms * 100:.3f}/{result.report.rel_hausdorff * 100:.3f}"
+    if geometry is not None:
+        from lattice_core import round_mesh
 
-            tri = round_mesh(result.mesh).tessellate(8)
-            d = np.abs(geometry.distance(surface_name, tri.vertices))
-            row["lat_err"] = f"{np.sqrt((d**2).mean()) / voxel:.3f}/{d.max() / voxel:.2f}"
+        tri = round_mesh(result.mesh).tessellate(8)
+        d = np.abs(geometry.distance(surface_name, tri.vertices))
+        row["lat_err"] = f"{np.sqrt((d**2).mean()) / voxel:.3f}/{d.max() / voxel:.2f}"
     row["total"] = time.perf_counter() - t0
     return row
 
@@ -100,12 +97,6 @@ def main() -> None:
     parser.add_argument("--phantom-shape", type=int, nargs=3, default=[512, 512, 100])
     parser.add_argument("--skip-headsq", action="store_true")
     args = parser.parse_args()
-    try:
-        conversion_function()
-        convert = True
-    except ConversionUnavailable as exc:
-        print(f"note: {exc}; timing the dense step only", file=sys.stderr)
-        convert = False
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -124,11 +115,11 @@ def main() -> None:
              "bone"),
         ]  # fmt: skip
         for label, options, surface in cases:
-            rows.append(run_case(label, path, options, geometry, surface, convert))
+            rows.append(run_case(label, path, options, geometry, surface))
     headsq = DATA / "volumes" / "headsq" / "quarter.nhdr"
     if not args.skip_headsq and headsq.exists():
-        rows.append(run_case("headsq skin 500", headsq, {"threshold": 500.0}, convert=convert))
-        rows.append(run_case("headsq bone 1150", headsq, {"threshold": 1150.0}, convert=convert))
+        rows.append(run_case("headsq skin 500", headsq, {"threshold": 500.0}))
+        rows.append(run_case("headsq bone 1150", headsq, {"threshold": 1150.0}))
     elif not args.skip_headsq:
         print(f"note: {headsq} absent; headsq rows skipped", file=sys.stderr)
 

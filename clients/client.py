@@ -13,8 +13,9 @@ its original client seq, which the server applies exactly once.
 
 Frames are handled in the socket's data callback, not by a task woken per frame
 (:class:`~clients.direct_frames.DirectFrames`), and the liveness check costs nothing per
-frame: after :data:`HEARTBEAT` s without a frame the client pings the server, and it reconnects
-when nothing arrives within half that again. Unacked ops wait in :mod:`clients.outbox`.
+frame: after ``heartbeat`` s (default :data:`HEARTBEAT`) without a frame the client pings the
+server, and it reconnects when nothing arrives within half that again. Unacked ops wait in
+:mod:`clients.outbox`.
 
 What the server tells a client about itself comes with ``welcome``: its limits, the close codes
 after which a client must not reconnect (:attr:`SessionClient.fatal_close_codes`; before the
@@ -172,6 +173,8 @@ class SessionClient:
         n: tessellation level of detail.
         reconnect: reconnect automatically after a dropped connection.
         backoff_base, backoff_cap: seconds; full-jitter exponential backoff.
+        heartbeat: seconds without a frame before the client pings the server (it reconnects
+            when nothing arrives within half that again).
         rng: random source of the backoff jitter (seed it for reproducible tests).
         shared: scenes shared with the other mirrors of this session in this process (bots):
             each op is then applied once for all of them (see :mod:`clients.shared_scenes`).
@@ -189,6 +192,7 @@ class SessionClient:
         reconnect: bool = True,
         backoff_base: float = 0.25,
         backoff_cap: float = 10.0,
+        heartbeat: float = HEARTBEAT,
         rng: random.Random | None = None,
         shared: SharedScenes | None = None,
     ) -> None:
@@ -215,6 +219,7 @@ class SessionClient:
         self.reconnect = reconnect
         self.backoff_base = backoff_base
         self.backoff_cap = backoff_cap
+        self.heartbeat = heartbeat
         self.rng = rng or random.Random()
         self.mirror = SceneMirror(self._took_op, self._replaced, shared)
         self.epoch: int | None = None
@@ -412,7 +417,7 @@ class SessionClient:
                 await ws.send_bytes(encode_frame({"t": "op", "cseq": cseq, "op": op}))
             self._emit("state", True)
             frames = self._stats["frames_in"]
-            self._heartbeat = loop.call_later(HEARTBEAT, self._check_alive, ws, frames, False)
+            self._heartbeat = loop.call_later(self.heartbeat, self._check_alive, ws, frames, False)
             code = None
             try:
                 # Once direct delivery has started, binary frames never reach this loop: it only
@@ -445,21 +450,23 @@ class SessionClient:
         return welcomed
 
     def _check_alive(self, ws: aiohttp.ClientWebSocketResponse, seen: int, pinged: bool) -> None:
-        """The heartbeat, at no cost per frame: a connection that read no frame for HEARTBEAT s
-        is pinged (the server answers with a pong frame); one that then reads nothing for
-        HEARTBEAT / 2 more is closed, and the client reconnects."""
+        """The heartbeat, at no cost per frame: a connection that read no frame for
+        :attr:`heartbeat` s is pinged (the server answers with a pong frame); one that then reads
+        nothing for half that more is closed, and the client reconnects."""
         if ws is not self._ws or ws.closed:
             return
         loop = asyncio.get_running_loop()
         frames = self._stats["frames_in"]
         if frames != seen:
-            handle = loop.call_later(HEARTBEAT, self._check_alive, ws, frames, False)
+            handle = loop.call_later(self.heartbeat, self._check_alive, ws, frames, False)
         elif not pinged:
             ping = encode_frame({"t": "ping", "ct": self.clock.now()})
             self._spawn(_send_quietly(ws, ping))
-            handle = loop.call_later(HEARTBEAT / 2, self._check_alive, ws, frames, True)
+            handle = loop.call_later(self.heartbeat / 2, self._check_alive, ws, frames, True)
         else:
-            log.warning("no frame from the server %g s after a ping; reconnecting", HEARTBEAT / 2)
+            log.warning(
+                "no frame from the server %g s after a ping; reconnecting", self.heartbeat / 2
+            )
             self._spawn(ws.close(code=CLOSE_GOING_AWAY, message=b"no answer to a ping"))
             return
         self._heartbeat = handle

@@ -542,14 +542,12 @@ async def test_bots_read_frames_in_the_socket_callback_and_miss_none(server):
 
 
 @pytest.mark.asyncio
-async def test_client_pings_a_silent_server_and_reconnects(monkeypatch):
+async def test_client_pings_a_silent_server_and_reconnects():
     import msgpack
     from aiohttp import WSMsgType, web
 
-    import clients.client
     from clients.client import SessionClient
 
-    monkeypatch.setattr(clients.client, "HEARTBEAT", 0.2)
     seen: list[list[str]] = []
 
     async def silent(request: web.Request) -> web.WebSocketResponse:
@@ -569,7 +567,7 @@ async def test_client_pings_a_silent_server_and_reconnects(monkeypatch):
     site = web.TCPSite(runner, "127.0.0.1", 0)
     await site.start()
     port = runner.addresses[0][1]
-    client = SessionClient(f"http://127.0.0.1:{port}", "t", backoff_base=0.01)
+    client = SessionClient(f"http://127.0.0.1:{port}", "t", backoff_base=0.01, heartbeat=0.2)
     try:
         with pytest.raises(TimeoutError):
             await client.connect(timeout=1.0)

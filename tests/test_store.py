@@ -160,6 +160,17 @@ async def test_sqlite_uses_wal_and_full_sync(tmp_path):
     db = sqlite3.connect(tmp_path / "log.db")
     assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     db.close()
-    # synchronous is per connection; the store sets FULL on its own (checked in its source).
-    source = Path(SqliteOpLog.__module__.replace(".", "/") + ".py")
-    assert "PRAGMA synchronous = FULL" in (Path(__file__).parents[1] / source).read_text()
+
+    # synchronous is a setting of each connection: read it on the store's own, on its thread.
+    settings: list[tuple[str, int]] = []
+
+    class Probed(SqliteOpLog):
+        def _connect(self) -> sqlite3.Connection:
+            db = super()._connect()
+            mode = db.execute("PRAGMA journal_mode").fetchone()[0]
+            settings.append((mode, db.execute("PRAGMA synchronous").fetchone()[0]))
+            return db
+
+    probed = Probed(tmp_path / "log.db")
+    await probed.close()
+    assert settings == [("wal", 2)]  # 2 = FULL: every commit is fsynced

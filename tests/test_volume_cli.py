@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
@@ -70,19 +69,6 @@ def test_reconstruct_writes_a_lattice_file(phantom_npy, tmp_path, capsys):
     # .npy carries no origin: its world is the phantom's shifted by the phantom's origin. The
     # control mesh sits around the skin ellipsoid (its rounded surface is checked elsewhere).
     assert np.abs(geometry.distance("skin", mesh.vertices + volume.origin)).max() < 20.0
-
-
-def test_reconstruct_says_when_conversion_is_unavailable(
-    phantom_npy, tmp_path, capsys, monkeypatch
-):
-    path, volume, _ = phantom_npy
-    monkeypatch.setitem(sys.modules, "lattice_core.convert", None)  # as if not installed
-    code = main(["reconstruct", str(path), "--spacing", spacing_arg(volume), "--preset", "skin",
-                 "--modality", "CT", "-o", str(tmp_path / "x.lat")])  # fmt: skip
-    err = capsys.readouterr().err
-    assert code == 2
-    assert "conversion to a Lattice mesh is unavailable" in err and "--dense" in err
-    assert not (tmp_path / "x.lat").exists()
 
 
 @pytest.mark.parametrize(

@@ -17,7 +17,6 @@ from lattice_core.volume.nrrd import read_nrrd, write_nrrd
 from lattice_core.volume.phantom import HeadGeometry, head_phantom
 from lattice_core.volume.readers import read_volume
 from lattice_core.volume.reconstruct import (
-    ConversionUnavailable,
     DenseSurface,
     reconstruct,
     reconstruct_surface,
@@ -32,7 +31,6 @@ from lattice_core.volume.tiling import tile_contour_stack
 __all__ = [
     "ContourSlice",
     "ContourStack",
-    "ConversionUnavailable",
     "DenseSurface",
     "HeadGeometry",
     "Progress",

@@ -132,20 +132,10 @@ def add_reconstruct(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
-    from lattice_core.volume.reconstruct import (
-        ConversionUnavailable,
-        conversion_function,
-        convert_surface,
-        reconstruct_surface_with_info,
-    )
+    from lattice_core.volume.reconstruct import convert_surface, reconstruct_surface_with_info
 
     if args.output is None and args.dense is None:
         return _fail("give -o OUT.lat, --dense DENSE.ply, or both")
-    if args.output is not None:
-        try:
-            conversion_function()  # before reading anything: say at once if it cannot work
-        except ConversionUnavailable as exc:
-            return _fail(str(exc))
     progress = _StderrProgress("reconstruct", args.quiet or args.json)
     times: dict[str, float] = {}
     t0 = time.perf_counter()

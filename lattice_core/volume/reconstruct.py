@@ -3,14 +3,12 @@
 :func:`reconstruct_surface` is the dense step (segmentation, marching cubes or contour tiling,
 Taubin smoothing) and is usable on its own; :func:`reconstruct_surface_with_info` also says how
 the surface was made. :func:`reconstruct` adds the conversion to a Lattice mesh with
-:func:`lattice_core.convert.convert_with_report`, imported only when needed; when that module
-is missing, :class:`ConversionUnavailable` says so. :func:`reconstruct_with_report` returns the
-conversion's result (mesh, ``.lat`` bytes, figures).
+:func:`lattice_core.convert.convert_with_report`, imported only when needed (it is heavy).
+:func:`reconstruct_with_report` returns the conversion's result (mesh, ``.lat`` bytes, figures).
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,10 +33,6 @@ MIN_SLICES = 4
 #: ... and slices at most this many times farther apart than the finest spacing; sparser stacks
 #: give terraced slabs, and the contour method (or character points) suits them better.
 MAX_ANISOTROPY = 10.0
-
-
-class ConversionUnavailable(RuntimeError):
-    """The Lattice conversion (``lattice_core.convert``) is not part of this installation."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,24 +197,6 @@ def reconstruct_surface_with_info(
     return DenseSurface(vertices, faces, info)
 
 
-def conversion_function():
-    """``lattice_core.convert.convert_with_report``; ConversionUnavailable when it is absent."""
-    try:
-        module = importlib.import_module("lattice_core.convert")
-    except ModuleNotFoundError as exc:
-        if exc.name != "lattice_core.convert":
-            raise
-        module = None
-    function = getattr(module, "convert_with_report", None)
-    if not callable(function):
-        raise ConversionUnavailable(
-            "conversion to a Lattice mesh is unavailable: lattice_core.convert is not part of "
-            "this installation; the dense surface is available from reconstruct_surface() "
-            "(lattice reconstruct --dense OUT.ply)"
-        )
-    return function
-
-
 def lat_metadata(volume: Volume, surface: DenseSurface) -> dict[str, str | int | float]:
     """Technical facts for the ``.lat`` metadata map (never patient data)."""
     out: dict[str, str | int | float] = {
@@ -273,10 +249,8 @@ def reconstruct_with_report(
         surface_options: keyword arguments of :func:`reconstruct_surface_with_info`.
 
     Raises:
-        ConversionUnavailable when ``lattice_core.convert`` is absent (checked before any work);
         VolumeError as :func:`reconstruct_surface_with_info`.
     """
-    conversion_function()  # fail before the (long) dense step when conversion is absent
     surface = reconstruct_surface_with_info(volume, progress=progress, **surface_options)
     return convert_surface(
         surface, volume, tolerance=tolerance, max_faces=max_faces, progress=progress
@@ -292,7 +266,8 @@ def convert_surface(
     progress: Progress | None = None,
 ):
     """Convert a dense surface made from ``volume`` (see :func:`reconstruct_with_report`)."""
-    convert_with_report = conversion_function()
+    from lattice_core.convert import convert_with_report
+
     return convert_with_report(
         surface.vertices,
         surface.faces,
