@@ -76,7 +76,7 @@ async def build_scene(nodes: int) -> bytes:
     info = model_entry(mesh, sha, len(data)).counts()
     store = MemoryOpLog()
     await store.create_session("relay", created=0.0)
-    room = await Room.open("relay", store, MonotonicClock(), lambda _sha: info)
+    room = await Room.open("relay", store, MonotonicClock(), lambda _kind, _sha: info)
     last = 0
     for op in setup_ops(sha, nodes):
         last = room.submit_system(op)

@@ -93,7 +93,7 @@ def make_ops(n: int, seed: int = 1) -> list[dict]:
 
 async def open_room(store: OpLog) -> Room:
     await store.create_session("bench", created=0.0)
-    room = await Room.open("bench", store, MonotonicClock(), lambda sha: INFO)
+    room = await Room.open("bench", store, MonotonicClock(), lambda kind, sha: INFO)
     room.submit_system(
         {"type": "participant.join", "participant": "p1", "name": "bench", "role": "host"}
     )

@@ -24,14 +24,16 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-import os
-import tempfile
+import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from lattice_core.atomic import atomic_write
 from replay.format import Recording, RecordingError
 from replay.player import Player, transport_position, verify
+from session.models import FILE_MODE, private_folder
+from session.ops import read_id
 from session.scene import Playback
 
 if TYPE_CHECKING:
@@ -71,17 +73,8 @@ def replay_path(data_dir: str | Path, sha256: str) -> Path:
 def _store_recording(path: Path, data: bytes) -> None:
     if path.exists():
         return  # content-addressed: the same bytes are there already
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    private_folder(path.parent)
+    atomic_write(path, data, mode=FILE_MODE)
 
 
 def _check(data: bytes) -> Recording:
@@ -116,10 +109,11 @@ async def open_replay(
         RecordingError if the recording is unusable or its ops do not replay; ModelError if an
         embedded model is not a valid .lat file; SessionExists; OpRejected for a bad id.
     """
+    session = read_id(session, "session") if session is not None else "s-" + secrets.token_hex(4)
     recording = await asyncio.to_thread(_check, data)
     digest = hashlib.sha256(data).hexdigest()
-    for lat in recording.models.values():
-        await asyncio.to_thread(server.models.put_lat, lat)
+    for lat in recording.models.values():  # readable by the replay session's audience
+        await asyncio.to_thread(server.models.put_lat, lat, session)
     await asyncio.to_thread(_store_recording, replay_path(server.data_dir, digest), data)
     header = recording.header
     label = header.meta.get("name") or header.session

@@ -282,7 +282,9 @@ async def synthetic_log(
         session, created=clock.now(), meta={"name": "Synthetic planning conference"}
     )
     config = RoomConfig(snapshot_every_ops=10**9, snapshot_every_s=math.inf)
-    room = await Room.open(session, store, clock, lambda s: counts if s == sha else None, config)
+    room = await Room.open(
+        session, store, clock, lambda kind, s: counts if s == sha else None, config
+    )
     setup: list[tuple[dict, str | None]] = [
         ({"type": "participant.join", "participant": p, "name": p[2:].title(), "role": r}, None)
         for p, r in STAFF.items()

@@ -31,7 +31,8 @@ from typing import Any
 
 from aiohttp import web
 
-from session.protocol import CLOSE_POLICY, ConnState, Limits
+from session.clock import Clock, MonotonicClock
+from session.protocol import CLOSE_GOING_AWAY, CLOSE_POLICY, ConnState, Limits
 
 try:  # the kernel's send-queue fill level (statistics only); not on Windows
     import fcntl
@@ -73,6 +74,10 @@ _PACK_LONG = struct.Struct("!BBQ").pack
 _last_frame: tuple[bytes, bytes] = (b"", b"")
 
 
+def _header_len(n: int) -> int:
+    return 2 if n < 126 else 4 if n < 65536 else 10
+
+
 def ws_frame(data: bytes) -> bytes:
     """``data`` as one unmasked, uncompressed binary WebSocket frame (RFC 6455 section 5.2),
     the form a server sends. A fan-out passes the same ``data`` to every receiver: the frame of
@@ -110,6 +115,7 @@ class Connection:
         transport: the connection's transport (``request.transport``), to write frames straight
             to the socket when nothing is waiting (see the module docstring); None: every frame
             goes through the writer task.
+        clock: server time, for the pacing of resyncs the client asks for.
 
     The room sets ``snapshot`` (returns the snapshot frame of its committed scene, used on
     resync) and ``role`` (the participant's current role) when the client joins.
@@ -121,10 +127,16 @@ class Connection:
         limits: Limits,
         *,
         transport: asyncio.WriteTransport | None = None,
+        clock: Clock | None = None,
     ) -> None:
         self.ws = ws
         self.limits = limits
         self._transport = transport
+        self._clock = clock or MonotonicClock()
+        self.last_heard = self._clock.now()  # server time of the last message from the client
+        self.expires: float | None = None  # the token's expiry, once the client joined
+        self._last_asked_snapshot = -float("inf")
+        self._resync_timer: asyncio.TimerHandle | None = None
         self._sending = False  # the writer task holds a frame it has not finished writing
         self.state = ConnState.AWAITING_HELLO
         self.session: str | None = None
@@ -144,6 +156,7 @@ class Connection:
         self.frames_in = 0
         self.frames_out = 0
         self.bytes_out = 0
+        self._written = 0  # bytes handed to the transport, WebSocket headers included
         self.ops_accepted = 0
         self.ops_rejected = 0
         self.acks_sent = 0
@@ -195,6 +208,42 @@ class Connection:
         if not self._closed and self.state is ConnState.LIVE:
             self._start_resync(count=resync)
 
+    def request_resync(self) -> None:
+        """A ``resync`` from the client: a snapshot now, or, if the last one it asked for is
+        younger than ``limits.resync_interval``, one when that interval has passed; requests in
+        between are coalesced into that one."""
+        if self._closed or self._resync_timer is not None:
+            return
+        wait = self._last_asked_snapshot + self.limits.resync_interval - self._clock.now()
+        if wait <= 0:
+            self._asked_snapshot()
+        else:
+            loop = asyncio.get_running_loop()
+            self._resync_timer = loop.call_later(wait, self._asked_snapshot)
+
+    def _asked_snapshot(self) -> None:
+        self._resync_timer = None
+        self._last_asked_snapshot = self._clock.now()
+        self.send_snapshot()
+
+    def delivered(self) -> int:
+        """Bytes the client has taken: written, less what is still in asyncio's buffer and the
+        kernel's send queue. It grows while a client reads, however slowly, and stops when it
+        is gone (the server's heartbeat tells the two apart with it)."""
+        stats = self._socket_statistics()
+        return (
+            self._written
+            - (stats["transport_buffered_bytes"] or 0)
+            - (stats["socket_unsent_bytes"] or 0)
+        )
+
+    def write_ping(self) -> None:
+        """Write a WebSocket ping straight to the socket, behind whatever is queued there."""
+        transport = self._transport
+        if transport is not None and not transport.is_closing() and not self._closed:
+            transport.write(b"\x89\x00")
+            self._written += 2
+
     def _write_now(self, data: bytes) -> bool:
         """Write ``data`` to the socket at once if nothing can be ahead of it: an empty queue,
         no frame in the writer's hands, and a transport that has passed every byte written so
@@ -210,7 +259,9 @@ class Connection:
             or transport.get_write_buffer_size()
         ):
             return False
-        transport.write(ws_frame(data))
+        frame = ws_frame(data)
+        transport.write(frame)
+        self._written += len(frame)
         self.frames_out += 1
         self.bytes_out += len(data)
         return True
@@ -253,11 +304,20 @@ class Connection:
         """Stop queueing; the writer flushes control frames already queued, then closes."""
         if self._closed:
             return
+        if self._resync_timer is not None:
+            self._resync_timer.cancel()
+            self._resync_timer = None
         self._closed = True
         self.state = ConnState.CLOSING
         self.close_code = code
         self.close_reason = reason
         self._wake.set()
+
+    def abort(self, reason: str) -> None:
+        """Close at once, without a close frame (a peer that reads nothing would not get it)."""
+        self.close_soon(CLOSE_GOING_AWAY, reason)
+        if self._transport is not None:
+            self._transport.abort()
 
     # -- writer (one task per connection) -------------------------------------------------------
     def _next_frame(self) -> bytes | None:
@@ -291,6 +351,7 @@ class Connection:
                     await self._wake.wait()
                     continue
                 self._sending = True
+                self._written += _header_len(len(data)) + len(data)
                 try:
                     await self.ws.send_bytes(data)
                 finally:

@@ -1,29 +1,34 @@
 """Model blob store: .lat files by sha256 in the data dir, with their counts.
 
 ``DATA/models/ab/<sha256>.lat`` holds the bytes exactly as uploaded (they must decode with
-``lattice_core.codec.decode``); ``<sha256>.json`` next to it holds :class:`ModelEntry`. Files are
-written to a temporary name and renamed, so a crash never leaves a half-written model. All
-methods block (disk, decoding): the server calls them in a worker thread.
+``lattice_core.codec.decode``); ``<sha256>.json`` next to it holds :class:`ModelEntry` (counts,
+and the sessions it was uploaded for, which may read it before any node uses it). Both are
+written with :func:`lattice_core.atomic.atomic_write`, the entry first: the ``.lat`` file is the
+commit point, and a model whose ``.lat`` is missing does not exist (a crash between the two
+writes leaves an entry that :meth:`ModelStore.recover` removes at start). Files are 0600 and
+folders 0700, whatever the umask and the data folder's mode: they are patient data. All methods
+block (disk, decoding): the server calls them in a worker thread.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import re
-import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write, remove_stale_temporaries
 from lattice_core.mesh import LatticeMesh
 
 DENSE_FORMATS = ("stl", "obj", "ply")
 _SHA_RE = re.compile(r"[0-9a-f]{64}\Z")
+FILE_MODE = 0o600
+FOLDER_MODE = 0o700
 
 
 #: Upload limits. Lattice models are coarse (hundreds to a few thousand faces); a checksum-valid
@@ -41,6 +46,7 @@ class ModelEntry:
     n_faces: int
     n_patches: int
     size: int  # bytes of the .lat file
+    sessions: tuple[str, ...] = ()  # sessions it was uploaded for (sorted)
 
     def counts(self) -> dict:
         """The ``model_info`` the server stamps into node.add ops."""
@@ -49,10 +55,6 @@ class ModelEntry:
 
 class ModelError(ValueError):
     """An uploaded model is not acceptable; the message says why."""
-
-
-class ConvertUnavailable(RuntimeError):
-    """Dense-mesh conversion needs ``lattice_core.convert``, which is not installed/built."""
 
 
 def is_sha256(text: str) -> bool:
@@ -73,18 +75,12 @@ def model_entry(mesh: LatticeMesh, sha256: str, size: int) -> ModelEntry:
     )
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def private_folder(path: Path) -> Path:
+    """Create ``path`` (and missing parents) with mode 0700, or narrow an existing one to it."""
+    path.mkdir(parents=True, exist_ok=True, mode=FOLDER_MODE)
+    if path.stat().st_mode & 0o077:
+        os.chmod(path, FOLDER_MODE)
+    return path
 
 
 class ModelStore:
@@ -103,8 +99,7 @@ class ModelStore:
         max_vertices: int = MAX_MODEL_VERTICES,
         max_faces: int = MAX_MODEL_FACES,
     ) -> None:
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.root = private_folder(Path(root))
         self.max_bytes = max_bytes
         self.max_vertices = max_vertices
         self.max_faces = max_faces
@@ -112,8 +107,11 @@ class ModelStore:
     def _path(self, sha256: str, suffix: str) -> Path:
         return self.root / sha256[:2] / f"{sha256}{suffix}"
 
-    def put_lat(self, data: bytes) -> ModelEntry:
+    def put_lat(self, data: bytes, session: str | None = None) -> ModelEntry:
         """Validate (decode) and store .lat bytes; returns the entry (existing if already there).
+
+        ``session``: the session it is uploaded for (it may read the model from now on); None
+        for models the operator or the server itself adds.
 
         Raises ModelError for an empty, oversized or undecodable upload (the codec's message,
         with offset and field, is included).
@@ -126,31 +124,58 @@ class ModelStore:
             raise ModelError(f"upload is {len(data)} bytes; the limit is {self.max_bytes}")
         sha = hashlib.sha256(data).hexdigest()
         known = self.entry(sha)
-        if known is not None:
+        if known is None:
+            try:
+                mesh = decode(data, max_vertices=self.max_vertices, max_faces=self.max_faces)
+            except CodecError as exc:
+                raise ModelError(f"not a valid .lat file: {exc}") from exc
+            entry = model_entry(mesh, sha, len(data))
+        elif session is None or session in known.sessions:
             return known
-        try:
-            mesh = decode(data, max_vertices=self.max_vertices, max_faces=self.max_faces)
-        except CodecError as exc:
-            raise ModelError(f"not a valid .lat file: {exc}") from exc
-        entry = model_entry(mesh, sha, len(data))
-        _atomic_write(self._path(sha, ".lat"), data)
-        _atomic_write(self._path(sha, ".json"), json.dumps(asdict(entry)).encode())
+        else:
+            entry = known
+        if session is not None:
+            entry = ModelEntry(
+                **{**asdict(entry), "sessions": tuple(sorted({*entry.sessions, session}))}
+            )
+        folder = private_folder(self._path(sha, "").parent)
+        atomic_write(folder / f"{sha}.json", json.dumps(asdict(entry)).encode(), mode=FILE_MODE)
+        if known is None:
+            atomic_write(folder / f"{sha}.lat", data, mode=FILE_MODE)  # the commit point
         return entry
 
-    def put_mesh(self, mesh: LatticeMesh) -> ModelEntry:
+    def put_mesh(self, mesh: LatticeMesh, session: str | None = None) -> ModelEntry:
         """Encode a LatticeMesh with the codec and store it."""
         from lattice_core.codec import encode
 
-        return self.put_lat(encode(mesh))
+        return self.put_lat(encode(mesh), session)
 
     def entry(self, sha256: str) -> ModelEntry | None:
-        if not is_sha256(sha256):
+        """The stored model's entry, or None (also for an entry whose .lat never landed)."""
+        if not is_sha256(sha256) or not self._path(sha256, ".lat").is_file():
             return None
         try:
             data = json.loads(self._path(sha256, ".json").read_text())
         except FileNotFoundError:
             return None
+        data["sessions"] = tuple(data.get("sessions", ()))
         return ModelEntry(**data)
+
+    def recover(self) -> int:
+        """Clean up after a crash (call at start): remove interrupted writes and entries whose
+        .lat never landed, and narrow old files to 0600; returns how many files were removed."""
+        removed = remove_stale_temporaries(self.root)
+        for meta in self.root.glob("*/*.json"):
+            if not meta.with_suffix(".lat").is_file():
+                meta.unlink(missing_ok=True)
+                removed += 1
+        for path in self.root.glob("*/*"):
+            if path.is_file() and path.stat().st_mode & 0o077:
+                os.chmod(path, FILE_MODE)
+        for folder in self.root.iterdir():
+            if folder.is_dir():
+                private_folder(folder)
+        return removed
 
     def path(self, sha256: str) -> Path | None:
         """Path of the stored .lat file, or None if unknown."""
@@ -164,48 +189,59 @@ class ModelStore:
         return None if path is None else path.read_bytes()
 
 
+#: |coordinate| above which a dense mesh is refused: beyond any anatomy in any unit, and small
+#: enough that the conversion's squared distances stay finite.
+MAX_DENSE_COORD = 1e9
+
+
 def convert_dense(
-    data: bytes,
+    path: str | os.PathLike,
     fmt: str,
-    *,
     tolerance: float | None = None,
     max_faces: int | None = None,
+    *,
     progress: Callable[[str, float], None] | None = None,
 ) -> bytes:
-    """Turn a dense triangle mesh (STL/OBJ/PLY bytes) into the bytes of a .lat file.
+    """Turn a dense triangle mesh file (STL/OBJ/PLY) into the bytes of a .lat file.
+
+    Runs as a job (session.jobs), in a process of its own.
 
     Args:
-        data: the file's bytes (untrusted).
+        path: the uploaded file (untrusted content).
         fmt: one of DENSE_FORMATS.
         tolerance, max_faces: passed to ``lattice_core.convert.convert_with_report`` (relative
             RMS wanted, cap on the lattice's triangle count; its defaults when None).
-        progress: ``progress(stage, fraction)`` as conversion proceeds (called in this thread).
+        progress: ``progress(stage, fraction)`` as conversion proceeds.
 
     Raises:
-        ConvertUnavailable when ``lattice_core.convert`` cannot be imported; ModelError when the
-        file does not parse or conversion rejects it.
+        ModelError when the file does not parse, has no triangles or coordinates beyond
+        MAX_DENSE_COORD, or conversion rejects it.
     """
-    try:
-        from lattice_core.convert import convert_with_report
-    except ImportError as exc:
-        raise ConvertUnavailable(
-            "dense mesh upload needs lattice_core.convert, which is not available in this build; "
-            "upload a .lat file instead"
-        ) from exc
+    from lattice_core.convert import convert_with_report
+
     if fmt not in DENSE_FORMATS:
         raise ModelError(f"format {fmt!r} is not one of {', '.join(DENSE_FORMATS)}")
     import trimesh
 
+    name = f"the uploaded {fmt.upper()} file"
     try:
-        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=True)
+        with open(path, "rb") as handle:
+            loaded = trimesh.load(handle, file_type=fmt, force="mesh", process=True)
         vertices = np.asarray(loaded.vertices, dtype=np.float64)
         faces = np.asarray(loaded.faces, dtype=np.int64)
     except Exception as exc:  # trimesh raises many types for bad files
-        raise ModelError(f"{fmt.upper()} file does not parse: {exc}") from exc
+        raise ModelError(f"{name} does not parse: {exc}") from exc
     if len(faces) == 0:
-        raise ModelError(f"{fmt.upper()} file holds no triangles")
+        raise ModelError(f"{name} holds no triangles")
+    bad = ~np.isfinite(vertices).all(axis=1) | (np.abs(vertices) > MAX_DENSE_COORD).any(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ModelError(
+            f"{name}: vertex {i} = {vertices[i].tolist()} is not finite or beyond "
+            f"+-{MAX_DENSE_COORD:g} ({int(bad.sum())} such vertices)"
+        )
     try:
         result = convert_with_report(vertices, faces, tolerance, max_faces, progress=progress)
     except ValueError as exc:  # LatticeMeshError included
-        raise ModelError(f"conversion failed: {exc}") from exc
+        raise ModelError(f"conversion of {name} failed: {exc}") from exc
     return result.data

@@ -34,6 +34,17 @@ CLOSE_FORBIDDEN = 4003  # kicked
 CLOSE_NO_SESSION = 4004
 CLOSE_HELLO_TIMEOUT = 4008
 
+#: Close codes after which a client must not reconnect by itself (docs/protocol.md section 9);
+#: the server sends them in ``welcome``, so clients need no copy of their own.
+FATAL_CLOSE_CODES = (
+    CLOSE_NORMAL,
+    CLOSE_TOO_BIG,
+    CLOSE_UNAUTHORIZED,
+    CLOSE_PROTOCOL,
+    CLOSE_FORBIDDEN,
+    CLOSE_NO_SESSION,
+)
+
 
 @dataclass(frozen=True)
 class Limits:
@@ -47,6 +58,8 @@ class Limits:
     send_queue_bytes: durable bytes queued for one client before it is moved to resync.
     eph_queue: ephemeral frames queued for one client; the oldest is dropped past it.
     hello_timeout: seconds a new connection may take to send ``hello``.
+    resync_interval: seconds between two snapshots a client asks for with ``resync``; asks in
+        between are coalesced into one snapshot at the end of the interval.
     """
 
     max_frame: int = 256 * 1024
@@ -60,6 +73,7 @@ class Limits:
     send_queue_bytes: int = 1 << 20
     eph_queue: int = 256
     hello_timeout: float = 10.0
+    resync_interval: float = 2.0
 
     def to_wire(self) -> dict:
         return asdict(self)
@@ -72,7 +86,7 @@ class ConnState(enum.Enum):
 
 
 CLIENT_FRAMES = ("hello", "op", "eph", "ping", "resync", "bye")
-SERVER_FRAMES = ("welcome", "snapshot", "ops", "ack", "error", "eph", "pong")
+SERVER_FRAMES = ("welcome", "snapshot", "ops", "models", "ack", "error", "eph", "pong")
 
 # Frames a client may send in each state; anything else is answered with an error and, before
 # hello, closes the connection (CLOSE_PROTOCOL).

@@ -4,7 +4,8 @@ Life of a client op (all on the event loop, no await until the commit):
 1. ``ops.validate`` (shape), ``scene.authorize`` (role from the scene), exactly-once check on
    (participant, client id, client seq);
 2. stamp: ``seq`` = head + 1, ``ts`` = server clock (never decreasing), ``by``, ``client``,
-   ``cseq``, plus server-derived fields (``model_info`` for node.add, ``at`` for playback);
+   ``cseq``, plus server-derived fields from the op type's stamp hook (``model_info`` for
+   node.add, ``at`` for playback);
 3. ``scene.apply_validated`` on the head scene; a rejection goes back to the sender as an error
    naming its cseq and changes nothing;
 4. the record is encoded once and queued for the committer.
@@ -23,7 +24,7 @@ import contextlib
 import itertools
 import logging
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import msgpack
@@ -32,9 +33,11 @@ from session import ops as ops_mod
 from session.clock import Clock
 from session.connection import Connection
 from session.ops import SERVER_AUTHOR, OpRejected
+from session.optype import EPHEMERAL_KINDS, OP_TYPES, StampContext, permissions
 from session.protocol import (
     CLOSE_FORBIDDEN,
     CLOSE_GOING_AWAY,
+    FATAL_CLOSE_CODES,
     PROTOCOL_VERSION,
     encode_frame,
     encode_record,
@@ -123,6 +126,11 @@ class _Pending:
     target: str | None  # participant of a kick
 
 
+#: A server resource an op refers to, by kind and id: ``resource("model", sha256)`` -> the
+#: model's counts, or None when the server does not have it.
+Resources = Callable[[str, str], "Mapping | None"]
+
+
 class RoomClosed(Exception):
     """The room stopped (shutdown or store failure); the client should reconnect."""
 
@@ -137,7 +145,8 @@ class Room:
         session: session id.
         store: the op log.
         clock: server clock (op timestamps, playback scheduling).
-        model_info: sha256 -> ``{"n_vertices", "n_edges", "n_patches"}`` or None if unknown.
+        resource: looks up what ops refer to for their stamp hooks (:data:`Resources`), e.g.
+            ``("model", sha256)`` -> ``{"n_vertices", "n_edges", "n_patches"}`` or None.
         config: snapshot and ring settings.
     """
 
@@ -146,14 +155,14 @@ class Room:
         session: str,
         store: OpLog,
         clock: Clock,
-        model_info: Callable[[str], dict | None],
+        resource: Resources,
         config: RoomConfig,
     ) -> None:
         self.session = session
         self.store = store
         self.clock = clock
         self.config = config
-        self._model_info = model_info
+        self._resource = resource
         self.epoch = 0
         self.scene: Scene = EMPTY_SCENE  # head: includes sequenced, not yet durable ops
         self.committed_scene: Scene = EMPTY_SCENE
@@ -190,11 +199,11 @@ class Room:
         session: str,
         store: OpLog,
         clock: Clock,
-        model_info: Callable[[str], dict | None],
+        resource: Resources,
         config: RoomConfig | None = None,
     ) -> Room:
         """Load a session from the store and become its writer. Raises SessionNotFound."""
-        room = cls(session, store, clock, model_info, config or RoomConfig())
+        room = cls(session, store, clock, resource, config or RoomConfig())
         await room._load()
         return room
 
@@ -254,19 +263,9 @@ class Room:
     def _stamp(self, op: dict, by: str, client: str | None, cseq: int | None) -> dict:
         ts = max(self.clock.now(), self._last_ts)
         record = dict(op)
-        kind = op["type"]
-        if kind == "node.add":
-            info = self._model_info(op["model"])
-            if info is None:
-                raise OpRejected(
-                    "not_found", f"model={op['model']} has not been uploaded (POST /api/models)"
-                )
-            record["model_info"] = info
-        elif kind.startswith("playback."):
-            lead = self.config.play_lead if kind == "playback.play" else 0.0
-            at = op.get("at")
-            at = ts + lead if at is None else at
-            record["at"] = min(max(at, ts), ts + ops_mod.MAX_LEAD)
+        stamp = OP_TYPES[op["type"]].stamp
+        if stamp is not None:
+            stamp(record, StampContext(ts, self.config.play_lead, self._resource))
         record["seq"] = self.head + 1
         record["ts"] = ts
         record["by"] = by
@@ -281,17 +280,21 @@ class Room:
         client: str | None = None,
         cseq: int | None = None,
         ack: tuple[Connection, int] | None = None,
+        *,
+        system: bool = False,
     ) -> int:
         """Validate, authorize, stamp and apply one op from ``by``; returns its seq.
 
         The op becomes durable (and is published) with the next commit; ``ack`` is the
-        connection and cseq to acknowledge then. Raises OpRejected (nothing changed). Callers
+        connection and cseq to acknowledge then. ``system`` marks the server's own ops (by
+        SERVER_AUTHOR), which are not authorised. Raises OpRejected (nothing changed). Callers
         that are not connections (benchmarks, replay) use :meth:`wait_committed`.
         """
         if self._closing or self.failed is not None:
             raise OpRejected("unavailable", "the session is shutting down; resend after reconnect")
         op = ops_mod.validate(bare, stamped=False)
-        authorize(self.scene, by, op)
+        if not system:
+            authorize(self.scene, by, op)
         record = self._stamp(op, by, client, cseq)
         scene = apply_validated(self.scene, record)
         data = encode_record(record)
@@ -302,7 +305,7 @@ class Room:
         self._ops_sequenced += 1
         self._note_accepted(record, seq, committed=False)
         key = None if client is None or cseq is None else (by, client, cseq)
-        target = record.get("participant") if op["type"] == "participant.kick" else None
+        target = record["participant"] if OP_TYPES[op["type"]].evicts else None
         self._pending.append(
             _Pending(LogRecord(seq, record["ts"], data), scene, op["type"], key, ack, target)
         )
@@ -312,7 +315,7 @@ class Room:
 
     def submit_system(self, bare: dict) -> int:
         """Sequence an op authored by the server itself (joins, leaves, demo setup)."""
-        return self.sequence(bare, SERVER_AUTHOR)
+        return self.sequence(bare, SERVER_AUTHOR, system=True)
 
     def offer(
         self,
@@ -550,6 +553,8 @@ class Room:
                     "server_time": self.clock.now(),
                     "mode": "resume" if tail_ok else "snapshot",
                     "limits": conn.limits.to_wire(),
+                    "permissions": permissions(),
+                    "fatal_close_codes": list(FATAL_CLOSE_CODES),
                 }
             )
         )
@@ -586,16 +591,16 @@ class Room:
         assert pid is not None
         payload = ops_mod.validate_ephemeral(frame)
         role = role_of(self.scene, pid)
-        kind = payload["kind"]
-        if role is None or role not in ops_mod.EPHEMERAL_ROLES[kind]:
-            raise OpRejected("forbidden", f"role {role} may not send ephemeral {kind}")
-        if kind == "drag" and payload["node"] not in self.scene.nodes:
-            raise OpRejected("not_found", f"node={payload['node']!r} is not a node of the scene")
+        kind = EPHEMERAL_KINDS[payload["kind"]]
+        if role is None or role not in kind.roles:
+            raise OpRejected("forbidden", f"role {role} may not send ephemeral {kind.name}")
+        if kind.check is not None:
+            kind.check(self.scene, payload)
         out = {"t": "eph", "by": pid, "ts": self.clock.now(), **payload}
         if "ct" in frame:
             out["ct"] = ops_mod.read_float(frame["ct"], "ct")
         data = encode_frame(out)
-        key = (pid, kind, payload.get("node"))
+        key = (pid, kind.name, None if kind.key is None else payload[kind.key])
         for other in self.connections:
             if other is not conn:
                 other.send_ephemeral(key, data)

@@ -12,24 +12,10 @@ import math
 
 import numpy as np
 
-from session.ops import OpRejected
-from session.scene import Scene, Track
+from session.fields import OpRejected
+from session.state import Scene, Track, playback_position, track_duration
 
-
-def track_duration(scene: Scene) -> float:
-    """End time (s) of the longest track; 0 without tracks."""
-    return max((t.times[-1] for t in scene.tracks.values()), default=0.0)
-
-
-def playback_position(scene: Scene, server_time: float) -> float:
-    """Timeline position (s) at ``server_time``: wrapped when looping, else clamped to the end."""
-    raw = scene.playback.raw_position(server_time)
-    duration = track_duration(scene)
-    if duration <= 0.0:
-        return max(0.0, raw)
-    if scene.playback.loop:
-        return math.fmod(max(0.0, raw), duration)
-    return min(max(0.0, raw), duration)
+__all__ = ["node_matrix", "playback_position", "track_duration", "track_pose"]
 
 
 def _quat_matrix(q: np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ async def _sensitive_log() -> tuple[MemoryOpLog, dict[str, bytes]]:
     store = MemoryOpLog()
     meta = {"name": "Doe, Jane - jaw", "patient": {"mrn": "88231", "age": 54}}
     await store.create_session("s1", created=clock.now(), meta=meta)
-    room = await Room.open("s1", store, clock, lambda s: counts if s == sha else None)
+    room = await Room.open("s1", store, clock, lambda kind, s: counts if s == sha else None)
 
     def server(op):
         clock.advance(0.5)

@@ -686,7 +686,7 @@ async def run_fake_network(seed: int, steps: int = 400, n_clients: int = 4) -> N
     store = MemoryOpLog()
     await store.create_session("s", created=0.0)
     clock = ManualClock(1000.0)
-    room = await Room.open("s", store, clock, lambda sha: INFO)
+    room = await Room.open("s", store, clock, lambda kind, sha: INFO)
     clients = [FakeClient(str(i)) for i in range(n_clients)]
     for c in clients:
         room.submit_system(

@@ -719,29 +719,8 @@ def _stl_sphere() -> bytes:
     return buffer.getvalue()
 
 
-def _has_convert() -> bool:
-    try:
-        import lattice_core.convert  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-@pytest.mark.asyncio
-async def test_dense_upload_without_converter_is_501(running, http):
-    if _has_convert():
-        pytest.skip("lattice_core.convert exists; test_dense_upload covers the real path")
-    headers = {"Authorization": "Bearer " + mint(running, "host")}
-    async with http.post(
-        running.url + "/api/models?format=stl", data=_stl_sphere(), headers=headers
-    ) as resp:
-        body = await resp.json()
-    assert resp.status == 501 and "lattice_core.convert" in body["message"]
-
-
 @pytest.mark.slow
 @pytest.mark.asyncio
-@pytest.mark.skipif(not _has_convert(), reason="lattice_core.convert is not available yet")
 async def test_dense_upload(running, http):
     headers = {"Authorization": "Bearer " + mint(running, "host")}
     async with http.post(

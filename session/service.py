@@ -1,0 +1,292 @@
+"""The state one server process shares between its WebSocket and HTTP handlers.
+
+:class:`SessionServer` holds the rooms, the op log, the model store, the token signer, the job
+runner and the limits on uploads, and answers the questions both kinds of handler ask: which
+role does this token have in its session now (a kick or a revoke counts at once, whatever the
+token says), may it read this model, and which model bytes go inline on a new connection.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import secrets
+import weakref
+from collections import OrderedDict
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from aiohttp import web
+
+from lattice_core.atomic import remove_stale_temporaries
+from session.auth import AuthError, Claims, TokenSigner, load_secret
+from session.clock import Clock, MonotonicClock
+from session.connection import Connection
+from session.jobs import Busy, JobRunner
+from session.listener import ConnectionGate, ConnectionLimits
+from session.models import ModelStore, private_folder
+from session.ops import read_id
+from session.protocol import CLOSE_GOING_AWAY, Limits, encode_frame
+from session.room import Room, RoomConfig
+from session.scene import role_of
+from session.store import OpLog, SessionInfo, SessionNotFound, open_store
+
+log = logging.getLogger("lattice.session")
+
+# Default SO_SNDBUF of a WebSocket connection (ServerConfig.socket_send_buffer): 64 KiB is
+# more than a second of drags for a room of 200 and the tail of a snapshot; the kernel
+# doubles it.
+SOCKET_SEND_BUFFER = 64 << 10
+UPLOADS_FOLDER = "uploads"
+
+
+@dataclass
+class ServerConfig:
+    """Everything a server needs; only ``data_dir`` is required.
+
+    data_dir: holds session.db, secret.key, models/, replays/ and uploads/ (created 0700).
+    limits: per-connection protocol limits.
+    room: snapshot and resume-ring settings.
+    clock: server time (default MonotonicClock).
+    store: op log override (default: SQLite in data_dir).
+    public_url: base of join links (default http://HOST:PORT of the listening socket).
+    max_upload: bytes of one dense-mesh or recording upload; bodies are streamed to a file
+        in ``uploads/`` and refused as soon as they pass it.
+    max_model_bytes: bytes of one .lat upload (Lattice models are a few KB).
+    max_uploads / max_uploads_per_session: uploads in flight at once, in total and for one
+        session; more are refused with 429 (``busy``).
+    max_jobs / max_jobs_per_session / job_memory: conversion and reconstruction jobs at once,
+        and the address space of each job's process (session.jobs).
+    decode_slots: .lat and recording decodes at once (each in a worker thread).
+    socket_send_buffer: SO_SNDBUF requested for every WebSocket connection (Linux doubles it
+        and stops autotuning it), so that a slow client holds at most its send queue
+        (``limits.send_queue_bytes``) plus this much kernel memory; autotuning would grow it
+        to ``net.ipv4.tcp_wmem``'s maximum (4 MB by default). It also caps the bytes in flight
+        per connection: at 100 ms round trip, 128 KiB moves about 1.3 MB/s, so raise it for
+        large snapshots over long paths. None leaves the kernel's default.
+    heartbeat: seconds of silence after which the server pings a WebSocket client; a client
+        silent for twice that, which has taken none of its queued bytes meanwhile, is closed
+        (session.ws).
+    connections: caps of the listening socket and the request-head timeout (session.listener).
+    keepalive_timeout: seconds an idle HTTP keep-alive connection is kept.
+    inline_model_bytes: model bytes sent on the socket to a client that asks for them in its
+        hello (``inline_models``), smallest models first, saving it a round trip per model.
+    """
+
+    data_dir: Path
+    limits: Limits = field(default_factory=Limits)
+    room: RoomConfig = field(default_factory=RoomConfig)
+    clock: Clock | None = None
+    store: OpLog | None = None
+    public_url: str | None = None
+    max_upload: int = 256 << 20
+    max_model_bytes: int = 16 << 20
+    max_uploads: int = 4
+    max_uploads_per_session: int = 2
+    max_jobs: int = 2
+    max_jobs_per_session: int = 1
+    job_memory: int | None = 4 << 30
+    decode_slots: int = 2
+    socket_send_buffer: int | None = SOCKET_SEND_BUFFER
+    heartbeat: float = 5.0
+    connections: ConnectionLimits = field(default_factory=ConnectionLimits)
+    keepalive_timeout: float = 15.0
+    inline_model_bytes: int = 64 << 10
+
+
+@dataclass(frozen=True, slots=True)
+class ServerStatistics:
+    rooms: int
+    connections: int
+    jobs_running: int
+    uploads_in_flight: int
+
+
+_MODEL_CACHE_BYTES = 16 << 20  # .lat bytes kept in memory for inline sending
+
+
+class SessionServer:
+    """Rooms, store, models and signer of one server process (the app's shared state)."""
+
+    def __init__(self, config: ServerConfig) -> None:
+        self.config = config
+        self.clock: Clock = config.clock or MonotonicClock()
+        self.data_dir = private_folder(Path(config.data_dir))
+        self.signer = TokenSigner(load_secret(self.data_dir), self.clock)
+        self.models = ModelStore(self.data_dir / "models", max_bytes=config.max_model_bytes)
+        self.models.recover()
+        self.uploads_dir = private_folder(self.data_dir / UPLOADS_FOLDER)
+        remove_stale_temporaries(self.uploads_dir)
+        self.store: OpLog = config.store or open_store(self.data_dir)
+        self.rooms: dict[str, Room] = {}
+        self._room_locks: dict[str, asyncio.Lock] = {}
+        self.connections: weakref.WeakSet[Connection] = weakref.WeakSet()
+        self.jobs = JobRunner(
+            self.clock,
+            max_running=config.max_jobs,
+            max_per_session=config.max_jobs_per_session,
+            memory_limit=config.job_memory,
+        )
+        self.decode_slots = asyncio.Semaphore(config.decode_slots)
+        self._uploads: dict[str, int] = {}
+        self._model_counts: dict[str, dict] = {}
+        self._model_bytes: OrderedDict[str, bytes] = OrderedDict()
+        self._model_bytes_total = 0
+        self.base_url = config.public_url or ""
+        self.gate: ConnectionGate | None = None  # the listening socket's, once it listens
+        self._closing = False
+
+    # -- models ---------------------------------------------------------------------------------
+    def model_info(self, sha256: str) -> dict | None:
+        """Counts of an uploaded model (memoised: models are immutable)."""
+        info = self._model_counts.get(sha256)
+        if info is None:
+            entry = self.models.entry(sha256)
+            if entry is None:
+                return None
+            info = self._model_counts[sha256] = entry.counts()
+        return info
+
+    def resource(self, kind: str, key: str) -> dict | None:
+        """What an op refers to, for its stamp hook (session.room.Resources)."""
+        return self.model_info(key) if kind == "model" else None
+
+    async def model_bytes(self, sha256: str) -> bytes | None:
+        """A stored model's bytes, from a bounded in-memory cache."""
+        data = self._model_bytes.get(sha256)
+        if data is not None:
+            self._model_bytes.move_to_end(sha256)
+            return data
+        data = await asyncio.to_thread(self.models.read, sha256)
+        if data is None or len(data) > _MODEL_CACHE_BYTES // 4:
+            return data
+        self._model_bytes[sha256] = data
+        self._model_bytes_total += len(data)
+        while self._model_bytes_total > _MODEL_CACHE_BYTES:
+            _, old = self._model_bytes.popitem(last=False)
+            self._model_bytes_total -= len(old)
+        return data
+
+    async def send_inline_models(self, conn: Connection, room: Room) -> None:
+        """After the welcome and snapshot: one ``models`` frame with the scene's smallest
+        models, up to ``inline_model_bytes`` in total (docs/protocol.md section 3.2)."""
+        budget = self.config.inline_model_bytes
+        sized = []
+        for sha in sorted(room.committed_scene.models):
+            entry = await asyncio.to_thread(self.models.entry, sha)
+            if entry is not None:
+                sized.append((entry.size, sha))
+        models = []
+        for size, sha in sorted(sized):
+            if size > budget:
+                break
+            data = await self.model_bytes(sha)
+            if data is None:
+                continue
+            budget -= size
+            models.append({"sha256": sha, "data": data})
+        conn.send_control(encode_frame({"t": "models", "models": models}))
+
+    # -- who may do what over HTTP ----------------------------------------------------------------
+    async def role_in_session(self, claims: Claims, session: str) -> str:
+        """The role a token's holder has in ``session`` now: the scene's role once they joined
+        (AuthError ``forbidden`` if kicked), the token's before. Raises SessionNotFound,
+        AuthError ``wrong_session``."""
+        if claims.is_admin:
+            return "admin"
+        if claims.session != session:
+            raise AuthError(
+                "wrong_session", f"token is for session {claims.session!r}, not {session!r}"
+            )
+        scene = (await self.room(session)).scene
+        if claims.participant not in scene.participants:
+            return claims.role
+        role = role_of(scene, claims.participant)
+        if role is None:
+            raise AuthError("forbidden", "you were removed from this session")
+        return role
+
+    async def may_read_model(self, claims: Claims, sha256: str) -> bool:
+        """Admins, and participants (not kicked) of a session whose scene uses the model or
+        for which it was uploaded."""
+        if claims.is_admin:
+            return True
+        await self.role_in_session(claims, claims.session)  # raises when kicked
+        room = await self.room(claims.session)
+        if sha256 in room.scene.models:
+            return True
+        entry = await asyncio.to_thread(self.models.entry, sha256)
+        return entry is not None and claims.session in entry.sessions
+
+    @contextlib.asynccontextmanager
+    async def upload_slot(self, session: str) -> AsyncIterator[None]:
+        """Hold one of the upload slots (Busy when none is free, in total or for ``session``)."""
+        total = sum(self._uploads.values())
+        mine = self._uploads.get(session, 0)
+        if total >= self.config.max_uploads or mine >= self.config.max_uploads_per_session:
+            raise Busy(
+                f"{total} uploads are in flight (at most {self.config.max_uploads}, "
+                f"{self.config.max_uploads_per_session} per session); try again shortly"
+            )
+        self._uploads[session] = mine + 1
+        try:
+            yield
+        finally:
+            left = self._uploads[session] - 1
+            if left:
+                self._uploads[session] = left
+            else:
+                del self._uploads[session]
+
+    # -- rooms ----------------------------------------------------------------------------------
+    async def room(self, session: str) -> Room:
+        """The live room of a session, loaded on first use. Raises SessionNotFound."""
+        room = self.rooms.get(session)
+        if room is not None and room.failed is None:
+            return room
+        lock = self._room_locks.setdefault(session, asyncio.Lock())
+        async with lock:
+            room = self.rooms.get(session)
+            if room is None or room.failed is not None:
+                if await self.store.get_session(session) is None:
+                    raise SessionNotFound(f"session {session!r} does not exist")
+                room = await Room.open(
+                    session, self.store, self.clock, self.resource, self.config.room
+                )
+                self.rooms[session] = room
+            return room
+
+    async def create_session(self, session: str | None = None, **meta: Any) -> SessionInfo:
+        """Create a session (random id when None). Raises SessionExists."""
+        session = (
+            read_id(session, "session") if session is not None else "s-" + secrets.token_hex(4)
+        )
+        return await self.store.create_session(session, created=self.clock.now(), meta=meta)
+
+    def link(self, token: str) -> str:
+        return f"{self.base_url}/join#token={token}"
+
+    async def close(self) -> None:
+        """Stop jobs, flush and snapshot every room, close every connection (GOING_AWAY)."""
+        self._closing = True
+        await self.jobs.close()
+        for room in list(self.rooms.values()):
+            await room.close()
+        for conn in list(self.connections):
+            conn.close_soon(CLOSE_GOING_AWAY, "server shutting down")
+
+    def statistics(self) -> ServerStatistics:
+        return ServerStatistics(
+            rooms=len(self.rooms),
+            connections=len(self.connections),
+            jobs_running=self.jobs.statistics().running,
+            uploads_in_flight=sum(self._uploads.values()),
+        )
+
+
+SERVER_KEY = web.AppKey("session_server", SessionServer)
+
+__all__ = ["SERVER_KEY", "Busy", "ServerConfig", "ServerStatistics", "SessionServer"]
