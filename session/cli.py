@@ -40,6 +40,37 @@ def add_serve(parser: argparse.ArgumentParser) -> None:
         help="SO_SNDBUF of each WebSocket socket in bytes, the kernel's share of a slow "
         "client's memory (default 65536; 0: the kernel's autotuned default)",
     )
+    parser.add_argument(
+        "--max-connections",
+        type=int,
+        help="open connections in total (default: the file-descriptor limit less 64, "
+        "at most 10,000); more are closed at once",
+    )
+    parser.add_argument(
+        "--max-connections-per-ip",
+        type=int,
+        default=1024,
+        help="open connections from one source address (default 1024)",
+    )
+    parser.add_argument(
+        "--head-timeout",
+        type=float,
+        default=5.0,
+        help="seconds a new connection may take to send its request head (default 5)",
+    )
+    parser.add_argument(
+        "--heartbeat",
+        type=float,
+        default=5.0,
+        help="seconds of silence before the server pings a WebSocket client; one silent for "
+        "twice that, which reads nothing meanwhile, is closed (default 5)",
+    )
+    parser.add_argument(
+        "--max-upload",
+        type=int,
+        default=256 << 20,
+        help="bytes of one dense-mesh or recording upload (default 256 MiB)",
+    )
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     parser.set_defaults(func=run_serve)
 
@@ -51,6 +82,7 @@ def run_serve(args: argparse.Namespace) -> int:
 async def _serve(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from session.listener import ConnectionLimits
     from session.protocol import Limits
     from session.server import ServerConfig, start_server
 
@@ -60,7 +92,25 @@ async def _serve(args: argparse.Namespace) -> int:
         if args.rate_limit <= 0:
             raise SystemExit(f"--rate-limit={args.rate_limit} must be positive")
         limits = replace(limits, rate=args.rate_limit, burst=max(1, int(2 * args.rate_limit)))
-    config = ServerConfig(Path(args.data), limits=limits, public_url=args.public_url)
+    for name in ("max_connections", "max_connections_per_ip", "max_upload"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise SystemExit(f"--{name.replace('_', '-')}={value} must be at least 1")
+    for name in ("head_timeout", "heartbeat"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"--{name.replace('_', '-')}={getattr(args, name)} must be positive")
+    config = ServerConfig(
+        Path(args.data),
+        limits=limits,
+        public_url=args.public_url,
+        max_upload=args.max_upload,
+        heartbeat=args.heartbeat,
+        connections=ConnectionLimits(
+            max_connections=args.max_connections,
+            max_per_address=args.max_connections_per_ip,
+            head_timeout=args.head_timeout,
+        ),
+    )
     if args.socket_send_buffer is not None:
         if args.socket_send_buffer < 0:
             raise SystemExit(f"--socket-send-buffer={args.socket_send_buffer} must be >= 0")

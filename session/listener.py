@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import resource
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -29,17 +31,52 @@ from typing import Any
 from aiohttp import web
 
 log = logging.getLogger("lattice.session")
+_ASYNCIO_LOG = logging.getLogger("asyncio")
 
 _HEAD_END = b"\r\n\r\n"
 
 
-def default_max_connections(reserve: int = 64) -> int:
-    """Connections the process can hold: its file-descriptor limit less ``reserve`` for the
-    store, models and logs (at most 10,000)."""
+#: Connections the listening socket queues, and so the most that asyncio accepts in one go.
+BACKLOG = 128
+
+
+def default_max_connections(reserve: int = 64 + BACKLOG) -> int:
+    """Connections the process can still hold: its file-descriptor limit less the descriptors
+    open now (libraries, the store, the listening socket) and ``reserve`` more: files, pipes
+    and job processes, and one accept burst (asyncio accepts up to the backlog at once, and a
+    refused connection holds its descriptor until the loop closes it) (at most 10,000)."""
     soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft == resource.RLIM_INFINITY:
         return 10_000
-    return max(16, min(10_000, soft - reserve))
+    try:
+        in_use = len(os.listdir("/proc/self/fd"))
+    except OSError:  # not Linux: assume a modest start-up
+        in_use = 64
+    return max(16, min(10_000, soft - in_use - reserve))
+
+
+class _RateLimitedAcceptErrors(logging.Filter):
+    """asyncio logs a traceback for every ``accept`` that fails for lack of descriptors; keep
+    one such record per ``interval`` seconds, with the count of those left out."""
+
+    def __init__(self, interval: float) -> None:
+        super().__init__()
+        self.interval = interval
+        self._last = -float("inf")
+        self._dropped = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if "socket.accept() out of system resource" not in str(record.msg):
+            return True
+        now = time.monotonic()
+        if now - self._last < self.interval:
+            self._dropped += 1
+            return False
+        self._last = now
+        record.msg = f"{record.msg} ({self._dropped} more since the last report)"
+        record.exc_info = None
+        self._dropped = 0
+        return True
 
 
 @dataclass(frozen=True)
@@ -60,6 +97,8 @@ class ConnectionLimits:
 
 @dataclass(frozen=True, slots=True)
 class GateStatistics:
+    max_connections: int
+    max_per_address: int
     open: int
     peak_open: int
     addresses: int
@@ -123,6 +162,8 @@ class ConnectionGate:
 
     def statistics(self) -> GateStatistics:
         return GateStatistics(
+            max_connections=self.max_connections,
+            max_per_address=self.limits.max_per_address,
             open=self._open,
             peak_open=self._peak,
             addresses=len(self._by_address),
@@ -204,7 +245,7 @@ class GuardedSite(web.BaseSite):
         limits: ConnectionLimits,
         *,
         shutdown_timeout: float = 60.0,
-        backlog: int = 1024,
+        backlog: int = BACKLOG,
     ) -> None:
         super().__init__(runner, shutdown_timeout=shutdown_timeout, backlog=backlog)
         self._host = host
@@ -222,6 +263,8 @@ class GuardedSite(web.BaseSite):
         factory: Any = self._runner.server
         assert factory is not None
         gate = self.gate = ConnectionGate(self._limits, loop)
+        if not any(isinstance(f, _RateLimitedAcceptErrors) for f in _ASYNCIO_LOG.filters):
+            _ASYNCIO_LOG.addFilter(_RateLimitedAcceptErrors(self._limits.log_interval))
         self._server = await loop.create_server(
             lambda: _GuardedProtocol(factory(), gate),
             self._host,

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import queue
 import sqlite3
 import threading
@@ -282,6 +283,7 @@ class SqliteOpLog:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        _private_file(self.path)
         self._jobs: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
         self._commits = 0
         self._appended = 0
@@ -512,6 +514,15 @@ class SqliteOpLog:
         self._closed = True
         self._jobs.put(None)
         await asyncio.to_thread(self._thread.join)
+
+
+def _private_file(path: Path) -> None:
+    """Create the database file 0600 (or narrow it) before SQLite opens it: SQLite gives its
+    -wal and -shm files the database file's mode, and the log holds patient data."""
+    os.close(os.open(path, os.O_RDWR | os.O_CREAT, 0o600))
+    for suffix in ("", "-wal", "-shm"):
+        with contextlib.suppress(FileNotFoundError):
+            os.chmod(f"{path}{suffix}", 0o600)
 
 
 def _info_from_row(row: tuple) -> SessionInfo:

@@ -333,6 +333,66 @@ REJECTIONS = [
     ("participant-unknown", {"type": "role.revoke", "participant": "p-zz"}, "not_found", "p-zz"),
     ("rate-range", {"type": "playback.rate", "rate": 100}, "out_of_range", "rate=100.0"),
     ("seek-negative", {"type": "playback.seek", "position": -1}, "out_of_range", "position=-1"),
+    # Values that are finite, pass a naive check, and would blank a model for everyone.
+    (
+        "transform-huge",  # its determinant is nan: inf * 0
+        {"type": "node.transform", "node": "n1", "transform": [1e200, *IDENTITY[1:]]},
+        "out_of_range",
+        "transform[0]=1e+200 is outside [-1000000.0, 1000000.0]",
+    ),
+    (
+        "transform-huge-translation",
+        {"type": "node.transform", "node": "n1", "transform": [*IDENTITY[:3], 1e9, *IDENTITY[4:]]},
+        "out_of_range",
+        "transform[3]=1000000000.0",
+    ),
+    (
+        "transform-singular",
+        {
+            "type": "node.transform",
+            "node": "n1",
+            "transform": [1e-5, *IDENTITY[1:5], 1e-5, *IDENTITY[6:10], 1e-5, *IDENTITY[11:]],
+        },
+        "bad_value",
+        "transform is singular",
+    ),
+    (
+        "move-huge",
+        {"type": "lattice.move", "node": "n1", "indices": [0], "positions": [[1e308, 0, 0]]},
+        "out_of_range",
+        "positions[0][0]=1e+308",
+    ),
+    (
+        "track-time-huge",
+        {
+            "type": "track.add",
+            "track": "t",
+            "node": "n1",
+            "times": [0, 1e300],
+            "poses": [[0, 0, 0, 1, 0, 0, 0], [0, 0, 0, 1, 0, 0, 0]],
+        },
+        "out_of_range",
+        "times[1]=1e+300",
+    ),
+    (
+        "track-pose-huge",
+        {
+            "type": "track.add",
+            "track": "t",
+            "node": "n1",
+            "times": [0],
+            "poses": [[1e12, 0, 0, 1, 0, 0, 0]],
+        },
+        "out_of_range",
+        "poses[0][0]=1000000000000.0",
+    ),
+    ("seek-huge", {"type": "playback.seek", "position": 1e308}, "out_of_range", "position=1e+308"),
+    (
+        "reserved-id",
+        {"type": "role.grant", "participant": "@server", "role": "host"},
+        "bad_value",
+        "reserved",
+    ),
 ]
 
 
@@ -521,6 +581,30 @@ def test_playback_positions_follow_server_time():
     assert playback_position(log.scene, 200.5) == pytest.approx(0.0)  # 3 + 2 * 0.5 wraps at 4
 
 
+def test_a_segment_starts_at_the_timeline_position_not_the_raw_one():
+    """docs/protocol.md 6.4: a command's position is the timeline position at ``at``, clamped
+    to [0, D] (or wrapped when looping), so a client that follows the document agrees."""
+    log = base_log()
+    log.do(
+        {
+            "type": "track.add",
+            "track": "t",
+            "node": "n1",
+            "times": [0.0, 1.0],
+            "poses": [[0, 0, 0, 1, 0, 0, 0], [1, 0, 0, 1, 0, 0, 0]],
+        }
+    )
+    log.ts = 10.0
+    log.do({"type": "playback.play"}, at=10.0)
+    log.ts = 11.355
+    log.do({"type": "playback.pause"})  # ran past D = 1.0
+    assert log.scene.playback.current.position == 1.0
+    log.do({"type": "playback.play", "loop": True}, at=11.355)
+    log.ts = 13.0
+    log.do({"type": "playback.pause"})  # 1.0 + 1.645, wrapped
+    assert log.scene.playback.current.position == pytest.approx(0.645)
+
+
 def test_track_pose_slerps_rotations():
     log = base_log()
     half = [0, 0, 0, math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)]  # 90 deg about z
@@ -608,12 +692,15 @@ def test_authorize_uses_the_scene_role():
         authorize(log.scene, "p-ed", edit)
     log.do({"type": "role.grant", "participant": "p-ed", "role": "presenter"})
     authorize(log.scene, "p-ed", edit)
-    with pytest.raises(OpRejected, match="may not target yourself"):
-        authorize(
-            log.scene,
-            "p-host",
-            validate({"type": "participant.kick", "participant": "p-host"}, stamped=False),
-        )
+    # A host may not kick, revoke or re-grant itself (a self-grant to viewer locks it out).
+    for op in (
+        {"type": "participant.kick", "participant": "p-host"},
+        {"type": "role.revoke", "participant": "p-host"},
+        {"type": "role.grant", "participant": "p-host", "role": "viewer"},
+        {"type": "role.grant", "participant": "p-host", "role": "host"},
+    ):
+        with pytest.raises(OpRejected, match="may not target yourself"):
+            authorize(log.scene, "p-host", validate(op, stamped=False))
     log.do({"type": "participant.kick", "participant": "p-ed"})
     with pytest.raises(OpRejected, match="not in this session"):
         authorize(log.scene, "p-ed", validate({"type": "chat.post", "text": "x"}, stamped=False))

@@ -6,11 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import io
-import os
 import signal
-import sys
 import time
-from pathlib import Path
 
 import aiohttp
 import msgpack
@@ -22,11 +19,11 @@ from session.auth import ADMIN_SESSION, signer_for
 from session.cli import ensure_session
 from session.clock import MonotonicClock
 from session.ops import IDENTITY, PLAY_LEAD, OpRejected
-from session.protocol import Limits, decode_server_frame, encode_frame
+from session.protocol import Limits, encode_frame
 from session.scene import EMPTY_SCENE, apply, scene_from_wire, scene_hash
-from session.server import ServerConfig, start_server
 from session.store import SqliteOpLog
 from session.timeline import playback_position
+from tests.server_support import Raw, mint, serve, spawn_server, upload
 
 
 @pytest.fixture(scope="module")
@@ -35,12 +32,6 @@ def demo_lat() -> bytes:
     from lattice_core.demo import demo_model
 
     return encode(demo_model())
-
-
-async def serve(tmp_path: Path, **config):
-    running = await start_server(ServerConfig(tmp_path / "data", **config))
-    await running.server.create_session("s1")
-    return running
 
 
 @pytest_asyncio.fixture
@@ -54,62 +45,6 @@ async def running(tmp_path):
 async def http():
     async with aiohttp.ClientSession() as session:
         yield session
-
-
-class Raw:
-    """A bare WebSocket speaking msgpack frames, for frames no well-behaved client sends."""
-
-    def __init__(self, ws: aiohttp.ClientWebSocketResponse) -> None:
-        self.ws = ws
-        self.close_code: int | None = None
-
-    @classmethod
-    async def open(
-        cls, http: aiohttp.ClientSession, running, token=None, client="c-raw", hello=True
-    ) -> Raw:
-        raw = cls(await http.ws_connect(running.ws_url, max_msg_size=0))
-        if hello:
-            await raw.send({"t": "hello", "v": 1, "token": token, "client": client})
-            assert (await raw.recv_type("welcome"))["t"] == "welcome"
-        return raw
-
-    async def send(self, frame) -> None:
-        await self.ws.send_bytes(frame if isinstance(frame, bytes) else encode_frame(frame))
-
-    async def recv(self, timeout: float = 5.0) -> dict | None:
-        msg = await asyncio.wait_for(self.ws.receive(), timeout)
-        if msg.type == aiohttp.WSMsgType.CLOSE:
-            self.close_code = msg.data  # the code in the close frame itself
-        if msg.type != aiohttp.WSMsgType.BINARY:
-            return None
-        return decode_server_frame(msg.data)
-
-    async def recv_type(self, kind: str, timeout: float = 5.0) -> dict:
-        deadline = time.monotonic() + timeout
-        while True:
-            frame = await self.recv(max(0.01, deadline - time.monotonic()))
-            if frame is None:
-                raise AssertionError(f"closed ({self.ws.close_code}) while waiting for {kind}")
-            if frame["t"] == kind:
-                return frame
-
-    async def closed(self, timeout: float = 5.0) -> tuple[int | None, list[dict]]:
-        """Read until the server closes; returns the close code and the frames before it."""
-        frames = []
-        while True:
-            frame = await self.recv(timeout)
-            if frame is None:
-                return self.close_code or self.ws.close_code, frames
-            frames.append(frame)
-
-
-def mint(running, role: str, **kw) -> str:
-    return running.server.signer.mint("s1", role, **kw)
-
-
-async def upload(running, data: bytes) -> str:
-    entry = await asyncio.to_thread(running.server.models.put_lat, data)
-    return entry.sha256
 
 
 # -- permissions --------------------------------------------------------------------------------
@@ -797,33 +732,12 @@ async def test_sessions_over_http(running, http):
 # -- SIGKILL during a burst ---------------------------------------------------------------------
 
 
-async def _spawn(data: Path) -> tuple[asyncio.subprocess.Process, str]:
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "session",
-        "serve",
-        "--port",
-        "0",
-        "--data",
-        str(data),
-        "--rate-limit",
-        "100000",
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    line = (await asyncio.wait_for(proc.stdout.readline(), 30)).decode()
-    assert "listening on" in line, line + (await proc.stderr.read()).decode()
-    return proc, line.split("listening on ")[1].split()[0]
-
-
 @pytest.mark.asyncio
 async def test_sigkill_during_burst_keeps_every_acked_op(tmp_path):
     data = tmp_path / "data"
     await ensure_session(data, "s1")
     signer = signer_for(data)
-    proc, url = await _spawn(data)
+    proc, url = await spawn_server(data)
     acked: list[tuple[str, int, int]] = []
     clients = [SessionClient(url, signer.mint("s1", "editor"), reconnect=False) for _ in range(3)]
     try:
@@ -862,7 +776,7 @@ async def test_sigkill_during_burst_keeps_every_acked_op(tmp_path):
         for client in clients:
             await client.close()
     assert len(snapshot_of_acks) >= 500
-    proc, url = await _spawn(data)
+    proc, url = await spawn_server(data)
     try:
         store = SqliteOpLog(data / "session.db")
         logged = {}
