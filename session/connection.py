@@ -32,7 +32,7 @@ from typing import Any
 from aiohttp import web
 
 from session.clock import Clock, MonotonicClock
-from session.protocol import CLOSE_GOING_AWAY, CLOSE_POLICY, ConnState, Limits
+from session.protocol import CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, ConnState, Limits
 
 try:  # the kernel's send-queue fill level (statistics only); not on Windows
     import fcntl
@@ -367,7 +367,7 @@ class Connection:
         if not self.ws.closed:
             with contextlib.suppress(ConnectionResetError, RuntimeError):
                 await self.ws.close(
-                    code=self.close_code or 1000, message=self.close_reason.encode()[:120]
+                    code=self.close_code or CLOSE_NORMAL, message=self.close_reason.encode()[:120]
                 )
 
     def statistics(self) -> ConnectionStatistics:
