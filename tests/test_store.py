@@ -20,12 +20,32 @@ from session.store import (
     SessionNotFound,
     SqliteOpLog,
 )
+from tests.redis_support import RedisServer
 
 Factory = Callable[[Path], OpLog]
+
+
+def _redis_log(tmp: Path) -> OpLog:
+    from session.store_redis import RedisOpLog, connect
+
+    # One server for the whole run; each test has keys of its own (a fresh prefix).
+    return RedisOpLog(connect(_REDIS.url), node="test", prefix=f"t{tmp.name}", retain=5)
+
+
 BACKENDS: dict[str, Factory] = {
     "memory": lambda tmp: MemoryOpLog(),
     "sqlite": lambda tmp: SqliteOpLog(tmp / "log.db"),
+    "redis": _redis_log,
 }
+_REDIS: RedisServer
+
+
+@pytest.fixture(scope="module")
+def redis_server(tmp_path_factory):
+    global _REDIS
+    _REDIS = RedisServer(tmp_path_factory.mktemp("redis")).start()
+    yield _REDIS
+    _REDIS.stop()
 
 
 def records(start: int, count: int, ts: float = 1.0) -> list[LogRecord]:
@@ -34,6 +54,8 @@ def records(start: int, count: int, ts: float = 1.0) -> list[LogRecord]:
 
 @pytest_asyncio.fixture(params=sorted(BACKENDS))
 async def store(request, tmp_path) -> AsyncIterator[OpLog]:
+    if request.param == "redis":
+        request.getfixturevalue("redis_server")
     log = BACKENDS[request.param](tmp_path)
     yield log
     await log.close()
@@ -163,3 +185,109 @@ async def test_sqlite_uses_wal_and_full_sync(tmp_path):
     # synchronous is per connection; the store sets FULL on its own (checked in its source).
     source = Path(SqliteOpLog.__module__.replace(".", "/") + ".py")
     assert "PRAGMA synchronous = FULL" in (Path(__file__).parents[1] / source).read_text()
+
+
+# -- Redis only: leases, trimming, durability, outages ------------------------------------------
+
+
+def _redis(server: RedisServer, node: str, **options):
+    from session.store_redis import RedisOpLog, connect
+
+    return RedisOpLog(connect(server.url), node=node, prefix="lease", **options)
+
+
+@pytest.mark.asyncio
+async def test_redis_lease_has_one_owner_and_fences_the_old_one(redis_server):
+    from session.store_redis import LeaseHeld
+
+    a = _redis(redis_server, "node-a", lease_ms=300)
+    b = _redis(redis_server, "node-b", lease_ms=300)
+    try:
+        await a.create_session("owned", created=0.0)
+        epoch_a = await a.acquire("owned")
+        with pytest.raises(LeaseHeld, match="owned by node-a"):
+            await b.acquire("owned")
+        assert await a.renew("owned", epoch_a)
+        assert await a.owner("owned") == f"node-a:{epoch_a}"
+        await a.append("owned", epoch_a, records(1, 3))
+        await asyncio.sleep(0.4)  # a stops renewing (paused): its lease lapses
+        epoch_b = await b.acquire("owned")
+        assert epoch_b == epoch_a + 1
+        assert not await a.renew("owned", epoch_a)  # a finds out it lost the lease
+        with pytest.raises(FencedError, match=f"epoch {epoch_a} is fenced"):
+            await a.append("owned", epoch_a, records(4, 1))  # and cannot append any more
+        await b.append("owned", epoch_b, records(4, 2))
+        assert [r.seq for r in await b.read("owned", 0)] == [1, 2, 3, 4, 5]
+        await b.release("owned", epoch_b)
+        assert await a.owner("owned") is None  # released: a takes over at once
+        assert await a.acquire("owned") == epoch_b + 1
+    finally:
+        await a.close()
+        await b.close()
+
+
+@pytest.mark.asyncio
+async def test_redis_trims_the_stream_behind_snapshots_and_still_reads_everything(redis_server):
+    log = _redis(redis_server, "node-t", retain=100)
+    try:
+        await log.create_session("long", created=0.0)
+        epoch = await log.acquire("long")
+        for start in range(1, 10_001, 500):
+            await log.append("long", epoch, records(start, 500))
+            await log.put_snapshot("long", epoch, start + 499, b"snap")
+        length = await log.client.xlen(log.key("long", "log"))
+        assert length <= 100 + 500, length  # bounded by the retention, not the history
+        everything = await log.read("long", 0)
+        assert [r.seq for r in everything] == list(range(1, 10_001))
+        assert everything[1234].data == b"op1235"
+        assert [r.seq for r in await log.read("long", 4095, limit=3)] == [4096, 4097, 4098]
+        assert [r.seq for r in await log.read("long", 9990)] == list(range(9991, 10_001))
+    finally:
+        await log.close()
+
+
+@pytest.mark.asyncio
+async def test_redis_acked_records_survive_a_redis_kill_and_an_outage_is_reported(tmp_path):
+    from session.store_redis import StoreUnavailable, durability
+
+    server = RedisServer(tmp_path / "redis").start()
+    log = _redis(server, "node-k")
+    try:
+        report = await durability(log.client)
+        assert report.durable and "fsyncs its append-only file" in report.describe()
+        await log.create_session("k", created=0.0)
+        epoch = await log.acquire("k")
+        await log.append("k", epoch, records(1, 200))  # returned: fsynced
+        server.kill()
+        with pytest.raises(StoreUnavailable, match="unreachable"):
+            await log.append("k", epoch, records(201, 1))
+        server.start()  # on the same port, from its append-only file
+        assert [r.seq for r in await log.read("k", 0)] == list(range(1, 201))
+        await log.append("k", epoch, records(201, 1))
+    finally:
+        await log.close()
+        server.stop()
+
+
+@pytest.mark.asyncio
+async def test_redis_durability_is_reported_as_it_is(tmp_path):
+    from session.store_redis import durability
+
+    server = RedisServer(tmp_path / "redis", appendfsync="everysec").start()
+    log = _redis(server, "node-d")
+    try:
+        report = await durability(log.client)
+        assert not report.durable
+        assert "NOT durable" in report.describe() and "appendfsync=everysec" in report.describe()
+    finally:
+        await log.close()
+        server.stop()
+
+
+def test_a_redis_password_is_refused_on_the_command_line():
+    from session.store_redis import connect
+
+    with pytest.raises(ValueError, match="LATTICE_REDIS_PASSWORD"):
+        connect("rediss://user:secret@127.0.0.1:6379/0")
+    with pytest.raises(ValueError, match="expected redis://"):
+        connect("http://127.0.0.1:6379")
