@@ -56,7 +56,7 @@ from session.scene import (
     scene_from_wire,
     scene_to_wire,
 )
-from session.store import LogRecord, OpLog, StoreError
+from session.store import LogRecord, OpLog, OrderError, StoreError, StoreUnavailable
 
 log = logging.getLogger("lattice.session")
 
@@ -169,7 +169,9 @@ class Room:
         self.head = 0
         self.committed = 0
         self.connections: set[Connection] = set()
-        self._online: dict[str, int] = {}
+        # Who is connected, per participant: (node, connection key) pairs, so that a room that
+        # sequences for several processes (session.cluster) counts theirs too.
+        self._presence: dict[str, set[tuple[str, str]]] = {}
         self._windows: dict[tuple[str, str], _Window] = {}
         self._waiting_acks: dict[int, list[tuple[Connection, int]]] = {}
         self._ring: deque[tuple[int, bytes]] = deque(maxlen=config.ring_ops)
@@ -180,6 +182,7 @@ class Room:
         self._committed_ts = 0.0
         self._closing = False
         self.failed: BaseException | None = None
+        self.outage: BaseException | None = None  # the store is unreachable (edits paused)
         self._committer: asyncio.Task | None = None
         self._snapshot_task: asyncio.Task | None = None
         self._snapshot_cache: tuple[int, bytes] | None = None
@@ -209,6 +212,11 @@ class Room:
 
     async def _load(self) -> None:
         self.epoch = await self.store.acquire(self.session)
+        await self._load_state()
+        self._start_sequencing()
+
+    async def _load_state(self) -> None:
+        """The committed scene from the latest snapshot and the log after it."""
         scene = EMPTY_SCENE
         seq = 0
         snap = await self.store.latest_snapshot(self.session)
@@ -222,32 +230,43 @@ class Room:
             for by, client, last, accepted in blob["clients"]:
                 window = _Window(last, last, {int(c): int(s) for c, s in accepted})
                 self._windows[(by, client)] = window
-        while True:
-            records = await self.store.read(self.session, seq, 5000)
-            if not records:
-                break
-            for record in records:
-                op = msgpack.unpackb(record.data, raw=False)
-                try:
-                    scene = apply(scene, op)
-                except OpRejected as exc:
-                    raise StoreError(
-                        f"session {self.session!r}: logged op {record.seq} does not apply: {exc}"
-                    ) from exc
-                seq = record.seq
-                self._last_ts = max(self._last_ts, record.ts)
-                self._note_accepted(op, seq, committed=True)
-                self._ring.append((seq, record.data))
         self.scene = self.committed_scene = scene
         self.head = self.committed = seq
-        self._committed_ts = self._last_ts
         self._last_snapshot_seq = snap.seq if snap is not None else 0
         self._last_snapshot_time = self.clock.now()
+        while True:
+            records = await self.store.read(self.session, self.committed, 5000)
+            if not records:
+                break
+            self.scene = self.committed_scene = self._apply_logged(records)
+            self.head = self.committed
+        self._committed_ts = self._last_ts
+
+    def _apply_logged(self, records: list[LogRecord]) -> Scene:
+        """Apply committed records read from the log to the committed scene (exactly-once
+        windows and resume ring follow); returns the new committed scene."""
+        scene = self.committed_scene
+        for record in records:
+            op = msgpack.unpackb(record.data, raw=False)
+            try:
+                scene = apply(scene, op)
+            except OpRejected as exc:
+                raise StoreError(
+                    f"session {self.session!r}: logged op {record.seq} does not apply: {exc}"
+                ) from exc
+            self._last_ts = max(self._last_ts, record.ts)
+            self._note_accepted(op, record.seq, committed=True)
+            self._ring.append((record.seq, record.data))
+            self.committed = record.seq
+        return scene
+
+    def _start_sequencing(self) -> None:
+        """Become the session's sequencer: start the committer. Nobody is connected to a
+        freshly opened room: anyone the log says is online left when the previous server
+        stopped."""
         self._committer = asyncio.create_task(self._commit_loop(), name=f"commit:{self.session}")
-        # Nobody is connected to a freshly opened room: anyone the log says is online left when
-        # the previous server stopped.
-        for pid, person in sorted(scene.participants.items()):
-            if person.online:
+        for pid, person in sorted(self.scene.participants.items()):
+            if person.online and not self._presence.get(pid):
                 self.submit_system({"type": "participant.leave", "participant": pid})
 
     def _note_accepted(self, op: dict, seq: int, *, committed: bool) -> None:
@@ -292,6 +311,10 @@ class Room:
         """
         if self._closing or self.failed is not None:
             raise OpRejected("unavailable", "the session is shutting down; resend after reconnect")
+        if self.outage is not None and not system:
+            raise OpRejected(
+                "unavailable", "the session's store is unreachable; edits wait until it is back"
+            )
         op = ops_mod.validate(bare, stamped=False)
         if not system:
             authorize(self.scene, by, op)
@@ -387,12 +410,41 @@ class Room:
                 continue
             batch, self._pending = self._pending, []
             try:
-                await self.store.append(self.session, self.epoch, [p.record for p in batch])
+                await self._append_durably(batch)
             except StoreError as exc:
                 self._fail(exc)
                 return
             self._publish(batch)
             self._maybe_snapshot()
+
+    async def _append_durably(self, batch: list[_Pending]) -> None:
+        """Append a batch, waiting out an unreachable store: the room then refuses new ops
+        (``unavailable``) and keeps serving what it has, and retries with backoff. An append
+        whose answer was lost may have landed: the store's head tells."""
+        records = [p.record for p in batch]
+        delay = 0.1
+        uncertain = False
+        while True:
+            try:
+                await self.store.append(self.session, self.epoch, records)
+                break
+            except StoreUnavailable as exc:
+                if self.outage is None:
+                    log.warning(
+                        "session %s: store unreachable, edits paused: %s", self.session, exc
+                    )
+                self.outage = exc
+                uncertain = True
+                await asyncio.sleep(delay)
+                delay = min(5.0, delay * 2)
+            except OrderError:
+                info = None if not uncertain else await self.store.get_session(self.session)
+                if info is None or info.head < records[-1].seq:
+                    raise
+                break  # the append that seemed lost had landed
+        if self.outage is not None:
+            log.warning("session %s: store reachable again", self.session)
+            self.outage = None
 
     def _publish(self, batch: list[_Pending]) -> None:
         self.committed = batch[-1].record.seq
@@ -428,6 +480,10 @@ class Room:
                         conn.close_soon(CLOSE_FORBIDDEN, "kicked")
         self._snapshot_cache = None
         self._notify_committed()
+        self._published(batch)
+
+    def _published(self, batch: list[_Pending]) -> None:
+        """After a batch went out (a hook for session.cluster, which tells other processes)."""
 
     def _notify_committed(self) -> None:
         if not self._commit_waiters:
@@ -482,6 +538,8 @@ class Room:
         seq, data = self._snapshot_blob()
         try:
             await self.store.put_snapshot(self.session, self.epoch, seq, data)
+        except StoreUnavailable:
+            return  # the next one will be due at once: nothing is lost but trimming
         except StoreError as exc:
             self._fail(exc)
             return
@@ -513,6 +571,13 @@ class Room:
             return role_of(self.scene, participant)
         return token_role
 
+    async def admit(
+        self, conn: Connection, name: str, token_role: str, resume: tuple[int, int] | None
+    ) -> None:
+        """:meth:`attach`, as the WebSocket endpoint calls it (a room that sequences in another
+        process waits for that process here)."""
+        self.attach(conn, name, token_role, resume)
+
     def attach(
         self, conn: Connection, name: str, token_role: str, resume: tuple[int, int] | None
     ) -> None:
@@ -524,16 +589,41 @@ class Room:
             raise RoomClosed("the session is shutting down")
         pid = conn.participant
         assert pid is not None
+        role = self.arrive(pid, name, token_role, (LOCAL, _key_of(conn)))
+        self.welcome(conn, role, resume)
+
+    def arrive(self, pid: str, name: str, token_role: str, where: tuple[str, str]) -> str:
+        """Count a connection of ``pid`` at ``where`` (node, connection key); the participant
+        joins (a server op) when it is their first. Returns their role; OpRejected if kicked."""
         role = self.effective_role(pid, token_role)
         if role is None:
             raise OpRejected("forbidden", f"participant {pid!r} was kicked from this session")
-        count = self._online.get(pid, 0)
+        present = self._presence.setdefault(pid, set())
         person = self.scene.participants.get(pid)
-        if count == 0 or person is None or not person.online:
+        if not present or person is None or not person.online:
             self.submit_system(
                 {"type": "participant.join", "participant": pid, "name": name, "role": role}
             )
-        self._online[pid] = count + 1
+        present.add(where)
+        return role
+
+    def depart(self, pid: str, where: tuple[str, str]) -> None:
+        """Forget a connection of ``pid``; the participant leaves when it was their last."""
+        present = self._presence.get(pid)
+        if present is None:
+            return
+        present.discard(where)
+        if present:
+            return
+        del self._presence[pid]
+        person = self.scene.participants.get(pid)
+        if person is not None and person.online and not self._closing and self.failed is None:
+            self.submit_system({"type": "participant.leave", "participant": pid})
+
+    def welcome(self, conn: Connection, role: str, resume: tuple[int, int] | None) -> None:
+        """Queue the welcome and the snapshot or the resumed tail; register the connection."""
+        pid = conn.participant
+        assert pid is not None
         ring_first = self._ring[0][0] if self._ring else self.committed + 1
         tail_ok = (
             resume is not None
@@ -574,16 +664,8 @@ class Room:
         if conn not in self.connections:
             return
         self.connections.discard(conn)
-        pid = conn.participant
-        assert pid is not None
-        count = self._online.get(pid, 1) - 1
-        if count > 0:
-            self._online[pid] = count
-            return
-        self._online.pop(pid, None)
-        person = self.scene.participants.get(pid)
-        if person is not None and person.online and not self._closing and self.failed is None:
-            self.submit_system({"type": "participant.leave", "participant": pid})
+        assert conn.participant is not None
+        self.depart(conn.participant, (LOCAL, _key_of(conn)))
 
     def ephemeral(self, conn: Connection, frame: dict) -> None:
         """Validate, stamp and fan out one ephemeral frame to every other connection."""
@@ -601,8 +683,12 @@ class Room:
             out["ct"] = ops_mod.read_float(frame["ct"], "ct")
         data = encode_frame(out)
         key = (pid, kind.name, None if kind.key is None else payload[kind.key])
+        self.fan_out_ephemeral(key, data, conn)
+
+    def fan_out_ephemeral(self, key: tuple, data: bytes, sender: Connection | None) -> None:
+        """Queue an ephemeral frame on every connection but its sender's."""
         for other in self.connections:
-            if other is not conn:
+            if other is not sender:
                 other.send_ephemeral(key, data)
 
     # -- shutdown ---------------------------------------------------------------------------------
@@ -629,7 +715,7 @@ class Room:
             head=self.head,
             committed=self.committed,
             connections=len(self.connections),
-            online=len(self._online),
+            online=len(self._presence),
             ops_sequenced=self._ops_sequenced,
             ops_rejected=self._ops_rejected,
             commits=self._commits,
@@ -640,6 +726,14 @@ class Room:
             snapshots_written=self._snapshots_written,
             last_snapshot_seq=self._last_snapshot_seq,
         )
+
+
+#: The node of this process's own connections in presence keys (a cluster names its nodes).
+LOCAL = "local"
+
+
+def _key_of(conn: Connection) -> str:
+    return format(id(conn), "x")
 
 
 def _ops_frames(records) -> list[bytes]:

@@ -86,6 +86,11 @@ class OrderError(StoreError):
     """A batch does not continue the session's sequence (gap, overlap or non-consecutive)."""
 
 
+class StoreUnavailable(StoreError):
+    """The store cannot be reached (a networked backend); nothing was written by the call, or
+    it is not known whether it was. Retry later."""
+
+
 class OpLog(Protocol):
     async def create_session(
         self, session: str, *, created: float, meta: Mapping[str, Any] | None = None

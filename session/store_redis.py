@@ -54,6 +54,7 @@ from session.store import (
     Snapshot,
     StoreError,
     StoreStatistics,
+    StoreUnavailable,
 )
 
 PASSWORD_ENV = "LATTICE_REDIS_PASSWORD"
@@ -67,10 +68,6 @@ class LeaseHeld(StoreError):
         super().__init__(f"the session is owned by {holder} for {ttl_ms} ms more")
         self.holder = holder
         self.ttl_ms = ttl_ms
-
-
-class StoreUnavailable(StoreError):
-    """Redis cannot be reached; nothing was written. Retry later."""
 
 
 _CREATE = """

@@ -298,7 +298,7 @@ async def _hello(server: SessionServer, conn: Connection, frame: dict) -> Room |
     conn.expires = claims.expires
     conn.state = ConnState.LIVE
     try:
-        room.attach(conn, claims.name, claims.role, resume)
+        await room.admit(conn, claims.name, claims.role, resume)
     except OpRejected as exc:
         conn.state = ConnState.AWAITING_HELLO
         _fatal(conn, CLOSE_FORBIDDEN, exc.code, exc.message, frame="hello")
