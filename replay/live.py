@@ -26,13 +26,10 @@ import asyncio
 import hashlib
 import secrets
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from lattice_core.atomic import atomic_write
 from replay.format import Recording, RecordingError
 from replay.player import Player, transport_position, verify
-from session.models import FILE_MODE, private_folder
 from session.ops import read_id
 from session.scene import Playback
 
@@ -65,16 +62,10 @@ class ReplayInfo:
         }
 
 
-def replay_path(data_dir: str | Path, sha256: str) -> Path:
-    """Where a server keeps the recording with this content hash."""
-    return Path(data_dir) / REPLAYS_DIR / f"{sha256}.lrec"
-
-
-def _store_recording(path: Path, data: bytes) -> None:
-    if path.exists():
-        return  # content-addressed: the same bytes are there already
-    private_folder(path.parent)
-    atomic_write(path, data, mode=FILE_MODE)
+def replay_name(sha256: str) -> str:
+    """The name a server keeps the recording with this content hash under (its blob store:
+    ``DATA/replays/<sha256>.lrec``, or Redis)."""
+    return f"{sha256}.lrec"
 
 
 def _check(data: bytes) -> Recording:
@@ -114,7 +105,7 @@ async def open_replay(
     digest = hashlib.sha256(data).hexdigest()
     for lat in recording.models.values():  # readable by the replay session's audience
         await asyncio.to_thread(server.models.put_lat, lat, session)
-    await asyncio.to_thread(_store_recording, replay_path(server.data_dir, digest), data)
+    await server.put_blob(REPLAYS_DIR, replay_name(digest), data)
     header = recording.header
     label = header.meta.get("name") or header.session
     info = await server.create_session(

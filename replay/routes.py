@@ -14,9 +14,9 @@ import asyncio
 from aiohttp import web
 
 from replay.format import RecordingError
-from replay.live import open_replay, replay_path
+from replay.live import REPLAYS_DIR, open_replay, replay_name
 from session.models import is_sha256
-from session.rest import claims_of, immutable_blob, json_error, require_admin, spool_upload
+from session.rest import claims_of, immutable_bytes, json_error, require_admin, spool_upload
 from session.service import SERVER_KEY
 from session.store import SessionExists
 
@@ -56,8 +56,8 @@ async def _get_replay(request: web.Request) -> web.StreamResponse:
         await server.role_in_session(claims, claims.session)  # a kick ends it
         info = await server.store.get_session(claims.session)
         readable = info is not None and info.meta.get("replay") == sha
-    path = replay_path(server.data_dir, sha) if readable else None
-    return await immutable_blob(request, sha, path, "recording")
+    data = await server.get_blob(REPLAYS_DIR, replay_name(sha)) if readable else None
+    return immutable_bytes(request, sha, data, "recording")
 
 
 def add_replay_routes(app: web.Application) -> None:

@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-from session.auth import ADMIN_SESSION, DEFAULT_TTL, signer_for
+from session.auth import ADMIN_SESSION, DEFAULT_TTL, TokenSigner, signer_for
 from session.ops import ROLES
 
 DEFAULT_DATA = "lattice-data"
@@ -71,6 +71,38 @@ def add_serve(parser: argparse.ArgumentParser) -> None:
         default=256 << 20,
         help="bytes of one dense-mesh or recording upload (default 256 MiB)",
     )
+    parser.add_argument(
+        "--store",
+        metavar="URL",
+        help="redis://HOST:PORT/DB (or rediss://, password in $LATTICE_REDIS_PASSWORD): share "
+        "sessions with other processes on that Redis; default: the SQLite store in --data",
+    )
+    parser.add_argument("--redis-prefix", default="lattice", help="Redis key prefix")
+    parser.add_argument(
+        "--redis-lease-ms",
+        type=int,
+        default=2000,
+        help="how long a session's owner keeps it without renewing (ms, default 2000): "
+        "the failover time is about this",
+    )
+    parser.add_argument(
+        "--redis-retain",
+        type=int,
+        default=10_000,
+        help="records kept in a session's stream behind its latest snapshot (default 10000); "
+        "older ones move to compressed archive chunks",
+    )
+    parser.add_argument(
+        "--redis-wait-replicas",
+        type=int,
+        default=0,
+        help="replicas every append waits for (WAIT) before an ack (default 0)",
+    )
+    parser.add_argument(
+        "--allow-volatile-store",
+        action="store_true",
+        help="start even if Redis's configuration does not make appends durable",
+    )
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     parser.set_defaults(func=run_serve)
 
@@ -85,6 +117,7 @@ async def _serve(args: argparse.Namespace) -> int:
     from session.listener import ConnectionLimits
     from session.protocol import Limits
     from session.server import ServerConfig, start_server
+    from session.store import StoreError
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
     limits = Limits()
@@ -110,15 +143,24 @@ async def _serve(args: argparse.Namespace) -> int:
             max_per_address=args.max_connections_per_ip,
             head_timeout=args.head_timeout,
         ),
+        store_url=args.store,
+        redis_prefix=args.redis_prefix,
+        redis_lease_ms=args.redis_lease_ms,
+        redis_retain=args.redis_retain,
+        redis_wait_replicas=args.redis_wait_replicas,
+        allow_volatile_store=args.allow_volatile_store,
     )
     if args.socket_send_buffer is not None:
         if args.socket_send_buffer < 0:
             raise SystemExit(f"--socket-send-buffer={args.socket_send_buffer} must be >= 0")
         config.socket_send_buffer = args.socket_send_buffer or None
-    running = await start_server(config, args.host, args.port)
-    print(
-        f"lattice serve: listening on {running.url} (data: {Path(args.data).resolve()})", flush=True
-    )
+    try:
+        running = await start_server(config, args.host, args.port)
+    except (StoreError, ValueError) as exc:
+        raise SystemExit(f"lattice serve: {exc}") from None
+    where = args.store or f"data: {Path(args.data).resolve()}"
+    print(f"lattice serve: listening on {running.url} ({where})", flush=True)
+    print(f"lattice serve: {running.server.durability}", file=sys.stderr, flush=True)
     if args.demo:
         from session.demo import setup_demo
 
@@ -146,7 +188,14 @@ async def _serve(args: argparse.Namespace) -> int:
 
 
 def add_token(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="the server's data dir (holds secret.key)")
+    parser.add_argument("--data", help="the server's data dir (holds secret.key)")
+    parser.add_argument(
+        "--store",
+        metavar="URL",
+        help="instead of --data: the servers' Redis (redis://HOST:PORT/DB), which holds the "
+        "secret and the sessions",
+    )
+    parser.add_argument("--redis-prefix", default="lattice", help="Redis key prefix")
     parser.add_argument("--session", help="session id; created if it does not exist")
     parser.add_argument("--role", default="viewer", choices=ROLES, help="default viewer")
     parser.add_argument("--name", default="", help="participant name shown to others")
@@ -170,7 +219,16 @@ def add_token(parser: argparse.ArgumentParser) -> None:
 
 
 def run_token(args: argparse.Namespace) -> int:
-    signer = signer_for(args.data)
+    if (args.data is None) == (args.store is None):
+        raise SystemExit("lattice token: give --data DIR or --store redis://... (one of them)")
+    if args.store is not None:
+        from session.store_redis import secret_from_redis, sync_client
+
+        client = sync_client(args.store)
+        signer = TokenSigner(secret_from_redis(client, args.redis_prefix))
+        client.close()
+    else:
+        signer = signer_for(args.data)
     if args.admin:
         token = signer.mint(ADMIN_SESSION, "host", name=args.name or "admin", ttl=args.ttl)
         print(token)
@@ -180,19 +238,35 @@ def run_token(args: argparse.Namespace) -> int:
     token = signer.mint(
         args.session, args.role, name=args.name, ttl=args.ttl, participant=args.participant
     )
-    created = asyncio.run(ensure_session(args.data, args.session))
+    created = asyncio.run(
+        ensure_session(args.data, args.session, store_url=args.store, prefix=args.redis_prefix)
+    )
     if created:
         print(f"lattice token: created session {args.session!r}", file=sys.stderr)
     print(token if args.token_only else f"{args.url.rstrip('/')}/join#token={token}")
     return 0
 
 
-async def ensure_session(data_dir: str | Path, session: str) -> bool:
-    """Create the session in the data dir's store if missing; True if it was created."""
+async def ensure_session(
+    data_dir: str | Path | None,
+    session: str,
+    *,
+    store_url: str | None = None,
+    prefix: str = "lattice",
+) -> bool:
+    """Create the session in the data dir's store (or the Redis at ``store_url``) if missing;
+    True if it was created."""
     from session.clock import MonotonicClock
-    from session.store import SessionExists, open_store
+    from session.store import OpLog, SessionExists, open_store
 
-    store = open_store(data_dir)
+    store: OpLog
+    if store_url is not None:
+        from session.store_redis import RedisOpLog, connect
+
+        store = RedisOpLog(connect(store_url), node="lattice-token", prefix=prefix)
+    else:
+        assert data_dir is not None
+        store = open_store(data_dir)
     try:
         if await store.get_session(session) is not None:
             return False

@@ -19,6 +19,7 @@ import re
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -138,11 +139,24 @@ class ModelStore:
             entry = ModelEntry(
                 **{**asdict(entry), "sessions": tuple(sorted({*entry.sessions, session}))}
             )
-        folder = private_folder(self._path(sha, "").parent)
-        atomic_write(folder / f"{sha}.json", json.dumps(asdict(entry)).encode(), mode=FILE_MODE)
-        if known is None:
-            atomic_write(folder / f"{sha}.lat", data, mode=FILE_MODE)  # the commit point
+        self._store(sha, json.dumps(asdict(entry)).encode(), None if known else data)
         return entry
+
+    def _store(self, sha: str, entry: bytes, data: bytes | None) -> None:
+        """Write an entry (and the model's bytes, unless already stored): the entry first, the
+        .lat last, so that the .lat is the commit point."""
+        folder = private_folder(self._path(sha, "").parent)
+        atomic_write(folder / f"{sha}.json", entry, mode=FILE_MODE)
+        if data is not None:
+            atomic_write(folder / f"{sha}.lat", data, mode=FILE_MODE)
+
+    def _load_entry(self, sha: str) -> bytes | None:
+        if not self._path(sha, ".lat").is_file():
+            return None
+        try:
+            return self._path(sha, ".json").read_bytes()
+        except FileNotFoundError:
+            return None
 
     def put_mesh(self, mesh: LatticeMesh, session: str | None = None) -> ModelEntry:
         """Encode a LatticeMesh with the codec and store it."""
@@ -152,12 +166,10 @@ class ModelStore:
 
     def entry(self, sha256: str) -> ModelEntry | None:
         """The stored model's entry, or None (also for an entry whose .lat never landed)."""
-        if not is_sha256(sha256) or not self._path(sha256, ".lat").is_file():
+        raw = self._load_entry(sha256) if is_sha256(sha256) else None
+        if raw is None:
             return None
-        try:
-            data = json.loads(self._path(sha256, ".json").read_text())
-        except FileNotFoundError:
-            return None
+        data = json.loads(raw)
         data["sessions"] = tuple(data.get("sessions", ()))
         return ModelEntry(**data)
 
@@ -177,16 +189,51 @@ class ModelStore:
                 private_folder(folder)
         return removed
 
-    def path(self, sha256: str) -> Path | None:
-        """Path of the stored .lat file, or None if unknown."""
+    def read(self, sha256: str) -> bytes | None:
+        """The stored .lat bytes, or None if unknown."""
         if not is_sha256(sha256):
             return None
-        path = self._path(sha256, ".lat")
-        return path if path.exists() else None
+        try:
+            return self._path(sha256, ".lat").read_bytes()
+        except FileNotFoundError:
+            return None
+
+
+class RedisModelStore(ModelStore):
+    """The model store in Redis, so that every process of a cluster has every model: one hash
+    per model (``P:model:<sha256>``: ``lat``, ``entry``), written in one command, so the model
+    and its entry appear together. Blocking calls, like the file store's (worker threads)."""
+
+    def __init__(
+        self,
+        client: Any,
+        prefix: str,
+        *,
+        max_bytes: int = 64 << 20,
+        max_vertices: int = MAX_MODEL_VERTICES,
+        max_faces: int = MAX_MODEL_FACES,
+    ) -> None:
+        self.client = client  # a synchronous redis.Redis
+        self.prefix = prefix
+        self.max_bytes = max_bytes
+        self.max_vertices = max_vertices
+        self.max_faces = max_faces
+
+    def _key(self, sha: str) -> str:
+        return f"{self.prefix}:model:{sha}"
+
+    def _store(self, sha: str, entry: bytes, data: bytes | None) -> None:
+        fields = {"entry": entry} if data is None else {"entry": entry, "lat": data}
+        self.client.hset(self._key(sha), mapping=fields)
+
+    def _load_entry(self, sha: str) -> bytes | None:
+        return self.client.hget(self._key(sha), "entry")
 
     def read(self, sha256: str) -> bytes | None:
-        path = self.path(sha256)
-        return None if path is None else path.read_bytes()
+        return self.client.hget(self._key(sha256), "lat") if is_sha256(sha256) else None
+
+    def recover(self) -> int:
+        return 0  # one HSET per write: nothing can be half-written
 
 
 #: |coordinate| above which a dense mesh is refused: beyond any anatomy in any unit, and small

@@ -122,17 +122,14 @@ def model_json(entry: ModelEntry) -> dict:
     }
 
 
-async def immutable_blob(
-    request: web.Request, sha: str, path: Path | None, what: str
-) -> web.StreamResponse:
+def immutable_bytes(request: web.Request, sha: str, data: bytes | None, what: str) -> web.Response:
     """Serve content-addressed bytes: immutable, ETag = sha256, 304 when the client has them."""
-    if path is None or not path.is_file():
+    if data is None:
         return json_error(404, "not_found", f"{what} {sha} is not stored here")
     etag = f'"{sha}"'
     headers = {"ETag": etag, "Cache-Control": IMMUTABLE}
     if etag in request.headers.get("If-None-Match", ""):
         return web.Response(status=304, headers=headers)
-    data = await asyncio.to_thread(path.read_bytes)
     return web.Response(body=data, content_type="application/octet-stream", headers=headers)
 
 
@@ -232,7 +229,7 @@ async def _get_model(request: web.Request) -> web.StreamResponse:
         server, sha = await _readable_model(request)
     except _NotReadable as exc:
         return json_error(404, "not_found", f"model {exc.sha} is not stored here")
-    return await immutable_blob(request, sha, server.models.path(sha), "model")
+    return immutable_bytes(request, sha, await server.model_bytes(sha), "model")
 
 
 async def _get_model_info(request: web.Request) -> web.Response:

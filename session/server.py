@@ -59,6 +59,7 @@ def create_app(config: ServerConfig) -> web.Application:
         server = SessionServer(config)
         app[SERVER_KEY] = server
         holder["server"] = server
+        await server.start()
         yield
         await server.store.close()
 

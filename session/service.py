@@ -11,28 +11,33 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import secrets
+import socket
 import weakref
 from collections import OrderedDict
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from aiohttp import web
 
-from lattice_core.atomic import remove_stale_temporaries
+from lattice_core.atomic import atomic_write, remove_stale_temporaries
 from session.auth import AuthError, Claims, TokenSigner, load_secret
 from session.clock import Clock, MonotonicClock
 from session.connection import Connection
 from session.jobs import Busy, JobRunner
 from session.listener import ConnectionGate, ConnectionLimits
-from session.models import ModelStore, private_folder
+from session.models import FILE_MODE, ModelStore, private_folder
 from session.ops import read_id
 from session.protocol import CLOSE_GOING_AWAY, Limits, encode_frame
 from session.room import Room, RoomConfig
 from session.scene import role_of
 from session.store import OpLog, SessionInfo, SessionNotFound, open_store
+
+if TYPE_CHECKING:
+    from session.cluster import ClusterNode
 
 log = logging.getLogger("lattice.session")
 
@@ -74,6 +79,15 @@ class ServerConfig:
     keepalive_timeout: seconds an idle HTTP keep-alive connection is kept.
     inline_model_bytes: model bytes sent on the socket to a client that asks for them in its
         hello (``inline_models``), smallest models first, saving it a round trip per model.
+    store_url: ``redis://HOST:PORT/DB`` (or ``rediss://``; password in $LATTICE_REDIS_PASSWORD)
+        to share sessions, models, recordings and the signing secret with other processes
+        (session.cluster); None: the embedded SQLite store of this data dir.
+    redis_prefix / redis_lease_ms / redis_retain / redis_wait_replicas: key prefix, how long
+        an owner's lease lasts unrenewed, records kept in a stream behind its snapshot, and
+        replicas each append waits for (session.store_redis).
+    allow_volatile_store: start even when Redis's configuration does not make appends durable
+        (acks could then be lost with Redis); the default refuses to start.
+    node: this process's name in the cluster (default: host, pid and a random suffix).
     """
 
     data_dir: Path
@@ -95,6 +109,13 @@ class ServerConfig:
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)
     keepalive_timeout: float = 15.0
     inline_model_bytes: int = 64 << 10
+    store_url: str | None = None
+    redis_prefix: str = "lattice"
+    redis_lease_ms: int = 2000
+    redis_retain: int = 10_000
+    redis_wait_replicas: int = 0
+    allow_volatile_store: bool = False
+    node: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,12 +136,19 @@ class SessionServer:
         self.config = config
         self.clock: Clock = config.clock or MonotonicClock()
         self.data_dir = private_folder(Path(config.data_dir))
-        self.signer = TokenSigner(load_secret(self.data_dir), self.clock)
-        self.models = ModelStore(self.data_dir / "models", max_bytes=config.max_model_bytes)
-        self.models.recover()
         self.uploads_dir = private_folder(self.data_dir / UPLOADS_FOLDER)
         remove_stale_temporaries(self.uploads_dir)
-        self.store: OpLog = config.store or open_store(self.data_dir)
+        self.cluster: ClusterNode | None = None
+        self.durability: str = "acks follow SQLite commits (WAL, synchronous=FULL)"
+        if config.store_url is not None:
+            self._open_redis(config)
+        else:
+            self.signer = TokenSigner(load_secret(self.data_dir), self.clock)
+            self.models: ModelStore = ModelStore(
+                self.data_dir / "models", max_bytes=config.max_model_bytes
+            )
+            self.models.recover()
+            self.store: OpLog = config.store or open_store(self.data_dir)
         self.rooms: dict[str, Room] = {}
         self._room_locks: dict[str, asyncio.Lock] = {}
         self.connections: weakref.WeakSet[Connection] = weakref.WeakSet()
@@ -138,6 +166,69 @@ class SessionServer:
         self.base_url = config.public_url or ""
         self.gate: ConnectionGate | None = None  # the listening socket's, once it listens
         self._closing = False
+
+    def _open_redis(self, config: ServerConfig) -> None:
+        import redis
+
+        from session.cluster import ClusterNode
+        from session.models import RedisModelStore
+        from session.store_redis import RedisOpLog, connect, secret_from_redis, sync_client
+
+        node = config.node or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
+        self.store = RedisOpLog(
+            connect(config.store_url),
+            node=node,
+            prefix=config.redis_prefix,
+            lease_ms=config.redis_lease_ms,
+            retain=config.redis_retain,
+            wait_replicas=config.redis_wait_replicas,
+        )
+        self._redis_sync: redis.Redis = sync_client(config.store_url)
+        self.signer = TokenSigner(
+            secret_from_redis(self._redis_sync, config.redis_prefix), self.clock
+        )
+        self.models = RedisModelStore(
+            self._redis_sync, config.redis_prefix, max_bytes=config.max_model_bytes
+        )
+        self.cluster = ClusterNode(self.store, self.clock)
+
+    async def start(self) -> None:
+        """What needs the event loop: with Redis, check what an ack will mean and join the
+        cluster (raises StoreError if Redis's configuration cannot make appends durable and
+        ``allow_volatile_store`` is off)."""
+        if self.cluster is None:
+            return
+        from session.store import StoreError
+        from session.store_redis import durability
+
+        report = await durability(self.store.client, self.config.redis_wait_replicas)
+        self.durability = report.describe()
+        if not report.durable and not self.config.allow_volatile_store:
+            raise StoreError(
+                f"{self.durability}. Configure Redis with appendonly yes and appendfsync always "
+                "(or run a replica and pass --redis-wait-replicas 1), or start with "
+                "--allow-volatile-store to accept it"
+            )
+        await self.cluster.start()
+
+    async def put_blob(self, kind: str, sha256: str, data: bytes) -> None:
+        """Store content-addressed bytes (recordings) where every process of the server can
+        read them: DATA/<kind>/<sha256>, or Redis with a Redis store."""
+        if self.cluster is not None:
+            await self.store.client.set(f"{self.config.redis_prefix}:blob:{kind}:{sha256}", data)
+            return
+        folder = private_folder(self.data_dir / kind)
+        path = folder / sha256
+        if not path.exists():
+            await asyncio.to_thread(atomic_write, path, data, mode=FILE_MODE)
+
+    async def get_blob(self, kind: str, sha256: str) -> bytes | None:
+        if self.cluster is not None:
+            return await self.store.client.get(f"{self.config.redis_prefix}:blob:{kind}:{sha256}")
+        try:
+            return await asyncio.to_thread((self.data_dir / kind / sha256).read_bytes)
+        except FileNotFoundError:
+            return None
 
     # -- models ---------------------------------------------------------------------------------
     def model_info(self, sha256: str) -> dict | None:
@@ -253,9 +344,17 @@ class SessionServer:
             if room is None or room.failed is not None:
                 if await self.store.get_session(session) is None:
                     raise SessionNotFound(f"session {session!r} does not exist")
-                room = await Room.open(
-                    session, self.store, self.clock, self.resource, self.config.room
-                )
+                if self.cluster is not None:
+                    from session.cluster import ClusterRoom
+
+                    room = await ClusterRoom.open_in(
+                        session, self.store, self.clock, self.resource, self.config.room,
+                        self.cluster,
+                    )  # fmt: skip
+                else:
+                    room = await Room.open(
+                        session, self.store, self.clock, self.resource, self.config.room
+                    )
                 self.rooms[session] = room
             return room
 
@@ -277,6 +376,9 @@ class SessionServer:
             await room.close()
         for conn in list(self.connections):
             conn.close_soon(CLOSE_GOING_AWAY, "server shutting down")
+        if self.cluster is not None:
+            await self.cluster.close()
+            self._redis_sync.close()
 
     def statistics(self) -> ServerStatistics:
         return ServerStatistics(

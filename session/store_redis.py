@@ -352,7 +352,7 @@ class RedisOpLog:
         entries = await self._call(
             self.client.xrange, self.key(session, "log"), f"{start + 1}-0", "+", count
         )
-        out += [_record(entry) for entry in entries]
+        out += [record_of_entry(entry) for entry in entries]
         return out
 
     async def _read_archive(self, session: str, after: int, limit: int | None) -> list[LogRecord]:
@@ -383,7 +383,7 @@ class RedisOpLog:
         )
         if not reply:
             return []
-        return [_record(entry) for entry in reply[0][1]]
+        return [record_of_entry(entry) for entry in reply[0][1]]
 
     # -- snapshots --------------------------------------------------------------------------
     async def put_snapshot(self, session: str, epoch: int, seq: int, data: bytes) -> None:
@@ -407,7 +407,7 @@ class RedisOpLog:
             entries = await self._call(
                 self.client.xrange, self.key(session, "log"), f"{archived + 1}-0", f"{last}-0"
             )
-            records = [_record(e) for e in entries]
+            records = [record_of_entry(e) for e in entries]
             chunk = zlib.compress(
                 msgpack.packb([[r.seq, r.ts, r.data] for r in records], use_bin_type=True), 6
             )
@@ -438,6 +438,25 @@ class RedisOpLog:
 
     async def close(self) -> None:
         await self.client.aclose()
+
+
+def sync_client(url: str) -> Any:
+    """A blocking Redis client for the same URL (the model store runs in worker threads)."""
+    import redis
+
+    connect(url)  # the same checks of the URL
+    return redis.Redis.from_url(url, password=os.environ.get(PASSWORD_ENV) or None)
+
+
+def secret_from_redis(client: Any, prefix: str) -> bytes:
+    """The token-signing secret every process of a cluster shares: 32 random bytes in
+    ``P:secret``, created by the first process that asks (SET NX)."""
+    key = f"{prefix}:secret"
+    client.set(key, os.urandom(32), nx=True)
+    secret = client.get(key)
+    if secret is None or len(secret) < 16:
+        raise StoreError(f"{key} in Redis does not hold a signing secret")
+    return bytes(secret)
 
 
 async def durability(client: aioredis.Redis, wait_replicas: int = 0) -> Durability:
@@ -484,6 +503,6 @@ def _info(session: str, row: Mapping[bytes, bytes]) -> SessionInfo:
     )
 
 
-def _record(entry: tuple[bytes, Mapping[bytes, bytes]]) -> LogRecord:
+def record_of_entry(entry: tuple[bytes, Mapping[bytes, bytes]]) -> LogRecord:
     entry_id, fields = entry
     return LogRecord(int(entry_id.split(b"-")[0]), float(fields[b"t"]), bytes(fields[b"d"]))
