@@ -292,9 +292,17 @@ class ClusterRoom(Room):
         asyncio.get_running_loop().create_task(self._forward(pid, client, cseq, bare))
 
     async def _forward(self, pid: str, client: str, cseq: int, bare: Any) -> None:
+        """Put a client's op in the owner's inbox, retrying while Redis is away (the op is
+        not acked meanwhile; a takeover resends it anyway)."""
         op = msgpack.packb(bare, use_bin_type=True)
-        with contextlib.suppress(StoreError):  # unanswered: resent after the owner is back
-            await self._send_inbox({"k": "op", "p": pid, "c": client, "q": cseq, "o": op})
+        delay = 0.1
+        while (pid, client, cseq) in self._forwarded and not self.owner and not self._closing:
+            try:
+                await self._send_inbox({"k": "op", "p": pid, "c": client, "q": cseq, "o": op})
+                return
+            except StoreError:
+                await asyncio.sleep(delay)
+                delay = min(5.0, delay * 2)
 
     async def _send_inbox(self, entry: dict) -> None:
         fields = {k: v if isinstance(v, bytes) else str(v) for k, v in entry.items()}

@@ -114,3 +114,182 @@ async def test_two_processes_serve_one_session(tmp_path, redis_url):
         for client in clients:
             await client.close()
         await stop(procs)
+
+
+async def _burst(client: SessionClient, acked: list, stop_at: asyncio.Event, tag: str) -> None:
+    """Post chat ops as fast as acks allow (at most 50 in flight) until ``stop_at``."""
+    window = asyncio.Semaphore(50)
+
+    async def one(i: int) -> None:
+        try:
+            cseq = client.send({"type": "chat.post", "text": f"{tag} {i}"})
+            acked.append((client.client_id, cseq, await client.wait_acked(cseq)))
+        except OpRejected:
+            pass  # in flight when its connection died: never acked
+        finally:
+            window.release()
+
+    i = 0
+    tasks = []
+    while not stop_at.is_set():
+        await window.acquire()
+        tasks.append(asyncio.create_task(one(i)))
+        i += 1
+    await asyncio.gather(*tasks, return_exceptions=True)
+
+
+async def _logged(url: str, session: str) -> dict[tuple[str, int], list[int]]:
+    import msgpack
+
+    from session.store_redis import RedisOpLog, connect
+
+    store = RedisOpLog(connect(url), node="reader")
+    try:
+        seen: dict[tuple[str, int], list[int]] = {}
+        for record in await store.read(session, 0):
+            op = msgpack.unpackb(record.data, raw=False)
+            if op["client"] is not None:
+                seen.setdefault((op["client"], op["cseq"]), []).append(op["seq"])
+        return seen
+    finally:
+        await store.close()
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_sigkill_of_the_owner_mid_burst_loses_no_acked_op(tmp_path, redis_url):
+    await ensure_session(None, "s1", store_url=redis_url)
+    signer = signer_of(redis_url)
+    procs = await spawn_processes(tmp_path, redis_url, 3)
+    (owner_proc, url_a), (_, url_b), (_, url_c) = procs
+    first = SessionClient(url_a, signer.mint("s1", "host"))  # the first to come: A owns
+    await first.connect()
+    writers = [SessionClient(u, signer.mint("s1", "editor")) for u in (url_b, url_b, url_c, url_c)]
+    viewer = SessionClient(url_c, signer.mint("s1", "viewer"))
+    acked: list[tuple[str, int, int]] = []
+    stop_at = asyncio.Event()
+    try:
+        for client in (*writers, viewer):
+            await client.connect()
+        tasks = [
+            asyncio.create_task(_burst(w, acked, stop_at, f"w{i}")) for i, w in enumerate(writers)
+        ]
+        while len(acked) < 300:
+            await asyncio.sleep(0.01)
+        epoch_before = viewer.epoch
+        owner_proc.send_signal(signal.SIGKILL)
+        killed_at = asyncio.get_running_loop().time()
+        # An op sent after the kill is acked once another process has taken over.
+        await asyncio.wait_for(writers[0].submit({"type": "chat.post", "text": "after"}), 10)
+        failover = asyncio.get_running_loop().time() - killed_at
+        await asyncio.sleep(0.5)
+        stop_at.set()
+        await asyncio.gather(*tasks)
+        await settle([*writers, viewer])
+        hashes = {c.scene_hash() for c in (*writers, viewer)}
+        assert len(hashes) == 1
+        logged = await _logged(redis_url, "s1")
+        missing = [a for a in acked if logged.get(a[:2]) != [a[2]]]
+        assert not missing, f"{len(missing)} acked ops not logged exactly once: {missing[:3]}"
+        twice = [k for k, seqs in logged.items() if len(seqs) > 1]
+        assert not twice, twice[:3]
+        assert failover < 3.0, failover
+        assert viewer.epoch == epoch_before + 1  # a new owner, and every client knows it
+        print(f"failover {failover:.2f} s, {len(acked)} acked ops")
+    finally:
+        stop_at.set()
+        for client in (first, *writers, viewer):
+            await client.close()
+        await stop(procs)
+
+
+async def _epochs(url: str, session: str) -> list[int]:
+    """The epoch of the owner that appended each record, in order."""
+    from redis.asyncio import Redis
+
+    client = Redis.from_url(url)
+    try:
+        return [int(f[b"e"]) for _, f in await client.xrange(f"lattice:{{{session}}}:log")]
+    finally:
+        await client.aclose()
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_a_paused_owner_is_fenced_when_it_wakes(tmp_path, redis_url):
+    await ensure_session(None, "s1", store_url=redis_url)
+    signer = signer_of(redis_url)
+    procs = await spawn_processes(tmp_path, redis_url, 2)
+    (owner_proc, url_a), (_, url_b) = procs
+    on_owner = SessionClient(url_a, signer.mint("s1", "editor"))
+    await on_owner.connect()  # the first to come: A owns
+    on_follower = SessionClient(url_b, signer.mint("s1", "editor"))
+    await on_follower.connect()
+    acked: list[tuple[str, int, int]] = []
+    stop_at = asyncio.Event()
+    tasks = [
+        asyncio.create_task(_burst(c, acked, stop_at, t))
+        for c, t in ((on_owner, "a"), (on_follower, "b"))
+    ]
+    try:
+        while len(acked) < 200:
+            await asyncio.sleep(0.01)
+        owner_proc.send_signal(signal.SIGSTOP)  # paused past its lease, mid-burst
+        await asyncio.wait_for(on_follower.submit({"type": "chat.post", "text": "taken over"}), 10)
+        owner_proc.send_signal(signal.SIGCONT)  # it wakes up believing it still owns
+        await asyncio.sleep(2.0)
+        stop_at.set()
+        await asyncio.gather(*tasks)
+        epochs = await _epochs(redis_url, "s1")
+        assert max(epochs) == 2  # the follower took over from the paused owner
+        new = epochs.index(max(epochs))
+        assert all(e == max(epochs) for e in epochs[new:]), "the old owner appended after"
+        logged = await _logged(redis_url, "s1")
+        missing = [a for a in acked if logged.get(a[:2]) != [a[2]]]
+        assert not missing, f"{len(missing)} acked ops not logged exactly once: {missing[:3]}"
+    finally:
+        stop_at.set()
+        owner_proc.send_signal(signal.SIGCONT)
+        for client in (on_owner, on_follower):
+            await client.close()
+        await stop(procs)
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_redis_killed_and_restarted_from_its_aof_loses_no_acked_op(tmp_path):
+    redis = RedisServer(tmp_path / "redis").start()
+    await ensure_session(None, "s1", store_url=redis.url)
+    signer = signer_of(redis.url)
+    procs = await spawn_processes(tmp_path, redis.url, 2)
+    (_, url_a), (_, url_b) = procs
+    writers = [SessionClient(u, signer.mint("s1", "editor")) for u in (url_a, url_b)]
+    acked: list[tuple[str, int, int]] = []
+    stop_at = asyncio.Event()
+    try:
+        for client in writers:
+            await client.connect()
+        tasks = [
+            asyncio.create_task(_burst(c, acked, stop_at, f"w{i}")) for i, c in enumerate(writers)
+        ]
+        while len(acked) < 200:
+            await asyncio.sleep(0.01)
+        redis.kill()
+        before = len(acked)
+        await asyncio.sleep(1.0)
+        assert len(acked) - before < 100  # nothing (beyond what was in flight) acked meanwhile
+        redis.start()
+        await asyncio.wait_for(writers[1].submit({"type": "chat.post", "text": "back"}), 20)
+        stop_at.set()
+        await asyncio.gather(*tasks)
+        await settle(writers, timeout=20)
+        assert writers[0].scene_hash() == writers[1].scene_hash()
+        logged = await _logged(redis.url, "s1")
+        missing = [a for a in acked if logged.get(a[:2]) != [a[2]]]
+        assert not missing, f"{len(missing)} acked ops not logged exactly once: {missing[:3]}"
+    finally:
+        stop_at.set()
+        for client in writers:
+            await client.close()
+        await stop(procs)
+        redis.stop()
