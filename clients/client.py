@@ -50,13 +50,8 @@ from clients.outbox import MAX_IN_FLIGHT, Outbox, WouldBlock
 from session.clock import Clock, MonotonicClock
 from session.ops import OpRejected, validate
 from session.protocol import (
-    CLOSE_FORBIDDEN,
     CLOSE_GOING_AWAY,
-    CLOSE_NO_SESSION,
-    CLOSE_NORMAL,
-    CLOSE_PROTOCOL,
-    CLOSE_TOO_BIG,
-    CLOSE_UNAUTHORIZED,
+    FATAL_CLOSE_CODES,
     PROTOCOL_VERSION,
     FrameError,
     decode_server_frame,
@@ -83,16 +78,7 @@ log = logging.getLogger("lattice.client")
 HEARTBEAT = 20.0
 #: Close codes after which the client does not reconnect, until a welcome tells it the
 #: server's own list (``fatal_close_codes``): a connection refused at hello has no welcome.
-FATAL_BEFORE_WELCOME = frozenset(
-    {
-        CLOSE_NORMAL,
-        CLOSE_TOO_BIG,
-        CLOSE_UNAUTHORIZED,
-        CLOSE_PROTOCOL,
-        CLOSE_FORBIDDEN,
-        CLOSE_NO_SESSION,
-    }
-)
+FATAL_BEFORE_WELCOME = frozenset(FATAL_CLOSE_CODES)
 #: The code this client closes with to simulate a network failure (:meth:`drop_connection`).
 CLOSE_DROPPED = 4999
 EVENTS = ("op", "snapshot", "ephemeral", "error", "state")

@@ -459,3 +459,20 @@ async def test_a_malformed_close_code_list_is_ignored(caplog):
     assert server.connections == 1  # the fallback list still holds 4004
     assert client.permissions is None
     assert "fatal_close_codes='all of them' is not a list of ints" in caplog.text
+
+
+@pytest.mark.asyncio
+async def test_the_client_keeps_what_the_real_server_welcomes_it_with(tmp_path):
+    from session.optype import permissions
+    from session.protocol import FATAL_CLOSE_CODES
+
+    running = await serve(tmp_path / "data")
+    client = SessionClient(running.url, running.server.signer.mint("s1", "viewer"))
+    try:
+        assert client.permissions is None  # nothing before the first welcome
+        await client.connect()
+        assert client.fatal_close_codes == frozenset(FATAL_CLOSE_CODES)
+        assert client.permissions == permissions()
+    finally:
+        await client.close()
+        await running.stop()
