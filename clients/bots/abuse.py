@@ -18,7 +18,13 @@ import aiohttp
 import msgpack
 
 from session.ops import IDENTITY
-from session.protocol import PROTOCOL_VERSION, encode_frame
+from session.protocol import (
+    CLOSE_POLICY,
+    CLOSE_PROTOCOL,
+    CLOSE_TOO_BIG,
+    PROTOCOL_VERSION,
+    encode_frame,
+)
 
 TIMEOUT = 10.0  # seconds to wait for any one answer
 _ids = itertools.count(1)
@@ -193,13 +199,17 @@ async def run_probes(url: str, token: str) -> dict:
         raw = await _open(http, ws_url, token)
         for _ in range(101):
             await raw.ws.send_bytes(b"\xc1")
-        results.append(_result("101 bad frames", "close 4002", f"close {await raw.close_code()}"))
+        results.append(
+            _result("101 bad frames", f"close {CLOSE_PROTOCOL}", f"close {await raw.close_code()}")
+        )
 
         # 3. A frame over max_frame: the WebSocket layer closes with 1009.
         raw = await _open(http, ws_url, token)
         await raw.ws.send_bytes(b"\x00" * (limits["max_frame"] + 1))
         results.append(
-            _result("frame over max_frame", "close 1009", f"close {await raw.close_code()}")
+            _result(
+                "frame over max_frame", f"close {CLOSE_TOO_BIG}", f"close {await raw.close_code()}"
+            )
         )
 
         # 4. A frame before hello: illegal_frame, close 4002.
@@ -208,7 +218,11 @@ async def run_probes(url: str, token: str) -> dict:
         kind, value = await raw.answer()
         results.append(_result("ping before hello", "error illegal_frame", _describe(kind, value)))
         results.append(
-            _result("ping before hello closes", "close 4002", f"close {await raw.close_code()}")
+            _result(
+                "ping before hello closes",
+                f"close {CLOSE_PROTOCOL}",
+                f"close {await raw.close_code()}",
+            )
         )
 
         # 5. A flood far over the rate: rate_limited, then close 1008 past 10 x burst drops.
@@ -222,7 +236,9 @@ async def run_probes(url: str, token: str) -> dict:
         results.append(
             _result(f"{flood} frames at once", "error rate_limited", _describe(kind, value))
         )
-        results.append(_result("flood closes", "close 1008", f"close {await raw.close_code()}"))
+        results.append(
+            _result("flood closes", f"close {CLOSE_POLICY}", f"close {await raw.close_code()}")
+        )
     return {"ok": all(r["ok"] for r in results), "probes": results}
 
 
