@@ -6,7 +6,7 @@ boundary flags). It is built once by :func:`build_topology`, which checks everyt
 :class:`LatticeMeshError` naming the offending face, edge or vertex. Positions are not part of it,
 so a presenter dragging vertices never rebuilds it.
 
-Half-edge conventions (as in the design note, section 2): half-edge ``h`` of face ``f`` at corner
+Half-edge conventions (as in docs/rounding.md §3.1): half-edge ``h`` of face ``f`` at corner
 ``i`` runs ``f[i] -> f[i+1]``; ``next``/``prev`` stay in the face; ``twin`` is the opposite
 half-edge in the neighbouring face, ``-1`` on a boundary.
 """
@@ -19,12 +19,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
-
-class LatticeMeshError(ValueError):
-    """A Lattice mesh (or its input) is invalid; the message names the element at fault."""
+from lattice_core.errors import LatticeMeshError
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:
@@ -135,6 +131,9 @@ class Topology:
         return self.n_vertices - self.n_edges + self.n_faces
 
     def n_components(self) -> int:
+        import scipy.sparse as sp  # imported on first use: importing topology stays light
+        from scipy.sparse.csgraph import connected_components
+
         graph = sp.coo_matrix(
             (np.ones(self.n_edges), (self.edges[:, 0], self.edges[:, 1])),
             shape=(self.n_vertices, self.n_vertices),
@@ -146,14 +145,16 @@ class Topology:
         boundary = np.flatnonzero(self.he_twin < 0)
         if len(boundary) == 0:
             return []
-        next_boundary = {}
-        for h in boundary:
-            next_boundary[int(self.he_src[h])] = int(h)
-        loops, seen = [], set()
+        next_boundary: dict[int, int] = {}
+        for edge in boundary:
+            next_boundary[int(self.he_src[edge])] = int(edge)
+        loops: list[np.ndarray] = []
+        seen: set[int] = set()
         for start in boundary:
             if int(start) in seen:
                 continue
-            loop, h = [], int(start)
+            loop: list[int] = []
+            h = int(start)
             while h not in seen:
                 seen.add(h)
                 loop.append(int(self.he_src[h]))
@@ -298,6 +299,9 @@ def _check_vertex_manifold(he_src, he_next, he_twin, he_prev, n_vertices) -> Non
     h = np.flatnonzero(he_twin >= 0)
     neighbour = he_next[he_twin[h]]
     n = len(he_src)
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
     graph = sp.coo_matrix((np.ones(len(h)), (h, neighbour)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     fans = np.unique(he_src * n + labels)

@@ -18,11 +18,9 @@ from pathlib import Path
 
 import pytest
 
+from lattice_testkit.web import WEB, node_executable, static_server
 from tests.web_support import (
     GOLDEN_LEVELS,
-    WEB,
-    node_executable,
-    static_server,
     write_lat_golden,
     write_scene_golden,
     write_surface_golden,
@@ -49,6 +47,7 @@ def test_golden_manifest_covers_the_zoo(golden_dir):
         assert all(level["n_triangles"] > 0 for level in model["levels"])
 
 
+@pytest.mark.slow
 def test_node_port_matches_golden(golden_dir):
     node = node_executable()
     if node is None:
@@ -72,6 +71,7 @@ def test_node_port_matches_golden(golden_dir):
         ]
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 @pytest.mark.asyncio(loop_scope="session")
 async def test_chromium_port_matches_golden(browser, golden_dir):

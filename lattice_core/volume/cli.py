@@ -1,4 +1,5 @@
-"""``lattice reconstruct`` and ``lattice slices``: registered in :data:`lattice_core.cli.COMMANDS`.
+"""``lattice reconstruct`` and ``lattice slices`` (registered in pyproject.toml's
+``lattice.commands`` entry points).
 
 Each ``add_*`` function receives its argparse sub-parser. Volume and reconstruction errors print
 ``lattice: error: <message>`` on stderr and exit with status 2; progress goes to stderr.
@@ -12,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from lattice_core.atomic import atomic_write
 from lattice_core.volume.data import VolumeError
 
 
@@ -22,7 +24,7 @@ def _triple(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not three comma-separated numbers") from None
     if len(values) != 3:
         raise argparse.ArgumentTypeError(f"{text!r} must be three comma-separated numbers X,Y,Z")
-    return values  # type: ignore[return-value]
+    return values[0], values[1], values[2]
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -32,7 +34,7 @@ def _pair(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not two comma-separated numbers") from None
     if len(values) != 2:
         raise argparse.ArgumentTypeError(f"{text!r} must be CENTER,WIDTH")
-    return values  # type: ignore[return-value]
+    return values[0], values[1]
 
 
 def _add_volume_options(parser: argparse.ArgumentParser) -> None:
@@ -89,6 +91,7 @@ def _read(args: argparse.Namespace, progress):
 
 
 def add_reconstruct(parser: argparse.ArgumentParser) -> None:
+    """CT/MR volume -> Lattice mesh"""
     parser.description = (
         "Segment a structure of a CT/MR volume, build its closed surface in the volume's world "
         "millimetres and convert it to a Lattice mesh (.lat)."
@@ -129,20 +132,10 @@ def add_reconstruct(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
-    from lattice_core.volume.reconstruct import (
-        ConversionUnavailable,
-        conversion_function,
-        convert_surface,
-        reconstruct_surface_with_info,
-    )
+    from lattice_core.volume.reconstruct import convert_surface, reconstruct_surface_with_info
 
     if args.output is None and args.dense is None:
         return _fail("give -o OUT.lat, --dense DENSE.ply, or both")
-    if args.output is not None:
-        try:
-            conversion_function()  # before reading anything: say at once if it cannot work
-        except ConversionUnavailable as exc:
-            return _fail(str(exc))
     progress = _StderrProgress("reconstruct", args.quiet or args.json)
     times: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -189,7 +182,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
             )
         except ValueError as exc:
             return _fail(f"conversion failed: {exc}")
-        args.output.write_bytes(result.data)
+        atomic_write(args.output, result.data)
         times["convert"] = time.perf_counter() - t1
         out["output"] = str(args.output)
         out["bytes"] = len(result.data)
@@ -223,6 +216,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
 
 
 def add_slices(parser: argparse.ArgumentParser) -> None:
+    """volume slice -> PNG with its placement"""
     parser.description = (
         "Write one slice of a volume as a PNG with a window, and beside it a .json with the "
         "slice's placement in world (model) millimetres."

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.volume.data import Volume, VolumeError
 
-_TYPES = {
+_TYPES: dict[np.dtype, tuple[str, ...]] = {
     np.dtype(np.int8): ("signed char", "int8", "int8_t", "char"),
     np.dtype(np.uint8): ("uchar", "unsigned char", "uint8", "uint8_t"),
     np.dtype(np.int16): ("short", "short int", "signed short", "signed short int", "int16",
@@ -160,11 +161,12 @@ def write_nrrd(
     if detached:
         data_path = path.with_suffix(".raw.gz" if encoding == "gzip" else ".raw")
         lines.append(f"data file: {data_path.name}")
-        path.write_text("\n".join(lines) + "\n", encoding="ascii")
-        data_path.write_bytes(payload)
+        # The data first, so that a header on disk never names a missing or partial data file.
+        atomic_write(data_path, payload)
+        atomic_write(path, ("\n".join(lines) + "\n").encode("ascii"))
         written.append(data_path)
     else:
-        path.write_bytes(("\n".join(lines) + "\n\n").encode("ascii") + payload)
+        atomic_write(path, ("\n".join(lines) + "\n\n").encode("ascii") + payload)
     return written
 
 
