@@ -36,7 +36,7 @@ import contextlib
 import logging
 import random
 import secrets
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit, urlunsplit
@@ -164,6 +164,9 @@ class SessionClient:
         rng: random source of the backoff jitter (seed it for reproducible tests).
         shared: scenes shared with the other mirrors of this session in this process (bots):
             each op is then applied once for all of them (see :mod:`clients.shared_scenes`).
+        fallback_urls: other server processes of the same session (docs/deploy.md): after a
+            lost connection the client reconnects to the next URL in turn, keeping its client
+            id, its unacked ops and its resume point.
     """
 
     def __init__(
@@ -181,6 +184,7 @@ class SessionClient:
         heartbeat: float = HEARTBEAT,
         rng: random.Random | None = None,
         shared: SharedScenes | None = None,
+        fallback_urls: Sequence[str] = (),
     ) -> None:
         self.feed = feed
         self._attached = False
@@ -188,6 +192,7 @@ class SessionClient:
             if url is not None or token is not None:
                 raise ValueError("give a url (and token) or a feed, not both")
             self.base_url = self.ws_url = ""
+            self._urls = [""]
             self._token: str | Callable[[], str] = ""
         else:
             if url is None:
@@ -196,8 +201,8 @@ class SessionClient:
             token = token if token is not None else link_token
             if token is None:
                 raise ValueError("no token: pass token= or a join link with #token=")
-            self.base_url = base
-            self.ws_url = base.replace("http", "ws", 1) + "/ws"
+            self._urls = [base, *(parse_link(u)[0] for u in fallback_urls)]
+            self._use_url(0)
             self._token = token
         self.client_id = client_id or "c-" + secrets.token_hex(8)
         self.clock = clock or MonotonicClock()
@@ -354,6 +359,11 @@ class SessionClient:
         self._synced.clear()
         self._emit("state", False)
 
+    def _use_url(self, index: int) -> None:
+        self._url_index = index % len(self._urls)
+        self.base_url = self._urls[self._url_index]
+        self.ws_url = self.base_url.replace("http", "ws", 1) + "/ws"
+
     def _current_token(self) -> str:
         return self._token() if callable(self._token) else self._token
 
@@ -375,6 +385,8 @@ class SessionClient:
                 self.outbox.fail_all(OpRejected("disconnected", "the connection was lost"))
                 return
             attempt = 0 if welcomed else attempt + 1
+            if len(self._urls) > 1:
+                self._use_url(self._url_index + 1)  # the next process (its URL's may be gone)
             delay = self.rng.uniform(0.0, min(self.backoff_cap, self.backoff_base * 2**attempt))
             self._stats["reconnects"] += 1
             await asyncio.sleep(delay)

@@ -183,10 +183,20 @@ async def _serve(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    loop.add_signal_handler(signal.SIGUSR1, _dump_tasks)
     await stop.wait()
     print("lattice serve: shutting down", file=sys.stderr, flush=True)
     await running.stop()
     return 0
+
+
+def _dump_tasks() -> None:
+    """SIGUSR1: print what every task of the server waits on (for an operator whose server
+    does not answer or does not stop)."""
+    for task in asyncio.all_tasks():
+        print(f"-- task {task.get_name()}", file=sys.stderr)
+        task.print_stack(limit=8, file=sys.stderr)
+    sys.stderr.flush()
 
 
 def add_token(parser: argparse.ArgumentParser) -> None:

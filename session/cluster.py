@@ -72,6 +72,7 @@ class ClusterNode:
         self.rooms: dict[str, ClusterRoom] = {}
         self._pubsub = self.client.pubsub(ignore_subscribe_messages=True)
         self._tasks: list[asyncio.Task] = []
+        self._closed = False
 
     def node_key(self, node: str) -> str:
         return f"{self.store.prefix}:node:{node}"
@@ -90,7 +91,7 @@ class ClusterNode:
         await self.client.set(self.node_key(self.name), b"1", px=NODE_TTL_MS)
 
     async def _heartbeat(self) -> None:
-        while True:
+        while not self._closed:
             await asyncio.sleep(NODE_TTL_MS / 3000)
             with contextlib.suppress(Exception):  # Redis away: the key lapses, as it should
                 await self._beat()
@@ -124,7 +125,7 @@ class ClusterNode:
             await self.client.publish(self.channel(session), payload)
 
     async def _listen(self) -> None:
-        while True:
+        while not self._closed:
             if not self._pubsub.subscribed:
                 await asyncio.sleep(0.05)
                 continue
@@ -142,11 +143,8 @@ class ClusterNode:
                 room.fan_out_ephemeral(tuple(key), data, None)
 
     async def close(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        self._closed = True
+        await _finish(self._tasks, timeout=1.5)
         with contextlib.suppress(Exception):
             await self._pubsub.aclose()
         with contextlib.suppress(Exception):
@@ -448,10 +446,10 @@ class ClusterRoom(Room):
 
     async def _promote(self, epoch: int) -> None:
         """Become the owner: catch up with the stream, then sequence."""
-        for task in self._tasks:
-            if task is not asyncio.current_task():
-                task.cancel()
         log.warning("session %s: taking over as owner at epoch %d", self.session, epoch)
+        self.owner = True  # ends the follower's loops
+        await _finish(self._tasks, timeout=1.0)
+        self.owner = False
         self.epoch = epoch
         while True:
             records = await self.redis.read(self.session, self.committed, 5000)
@@ -604,11 +602,10 @@ class ClusterRoom(Room):
                             self.submit_system({"type": "participant.leave", "participant": pid})
 
     async def close(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        # The loops end by themselves once _closing is set (their Redis reads block briefly);
+        # cancelling redis-py in a blocking read can leave it waiting for ever.
+        self._closing = True
+        await _finish(self._tasks, timeout=self.redis.lease_ms / 1000 + 1.0)
         await self.node.unsubscribe(self)
         if self.owner:
             await super().close()
@@ -618,6 +615,18 @@ class ClusterRoom(Room):
             self._closing = True
             for conn in list(self.connections):
                 conn.close_soon(CLOSE_GOING_AWAY, "server shutting down")
+
+
+async def _finish(tasks: list[asyncio.Task], timeout: float) -> None:
+    """Wait for tasks to end, cancelling those still running after ``timeout``."""
+    pending = [t for t in tasks if t is not asyncio.current_task() and not t.done()]
+    if not pending:
+        return
+    _, late = await asyncio.wait(pending, timeout=timeout)
+    for task in late:
+        task.cancel()
+    if late:
+        await asyncio.wait(late, timeout=1.0)
 
 
 def _next_id(entry_id: bytes) -> str:

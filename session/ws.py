@@ -44,7 +44,7 @@ from session.protocol import (
 )
 from session.room import Room, RoomClosed
 from session.service import SERVER_KEY
-from session.store import SessionNotFound
+from session.store import SessionNotFound, StoreError
 
 if TYPE_CHECKING:
     from session.service import SessionServer
@@ -290,6 +290,9 @@ async def _hello(server: SessionServer, conn: Connection, frame: dict) -> Room |
             f"session {claims.session!r} does not exist",
             frame="hello",
         )
+        return None
+    except StoreError as exc:  # the store is unreachable: come back later
+        _fatal(conn, CLOSE_GOING_AWAY, "unavailable", str(exc), frame="hello")
         return None
     conn.session = claims.session
     conn.participant = claims.participant

@@ -162,14 +162,19 @@ async def test_sigkill_of_the_owner_mid_burst_loses_no_acked_op(tmp_path, redis_
     signer = signer_of(redis_url)
     procs = await spawn_processes(tmp_path, redis_url, 3)
     (owner_proc, url_a), (_, url_b), (_, url_c) = procs
-    first = SessionClient(url_a, signer.mint("s1", "host"))  # the first to come: A owns
+    # The first to come makes A the owner; it also writes, and when A dies it goes on through
+    # the other processes with its unacked ops (join links name no process).
+    first = SessionClient(url_a, signer.mint("s1", "host"), fallback_urls=[url_b, url_c])
     await first.connect()
-    writers = [SessionClient(u, signer.mint("s1", "editor")) for u in (url_b, url_b, url_c, url_c)]
+    writers = [
+        first,
+        *(SessionClient(u, signer.mint("s1", "editor")) for u in (url_b, url_b, url_c, url_c)),
+    ]
     viewer = SessionClient(url_c, signer.mint("s1", "viewer"))
     acked: list[tuple[str, int, int]] = []
     stop_at = asyncio.Event()
     try:
-        for client in (*writers, viewer):
+        for client in (*writers[1:], viewer):
             await client.connect()
         tasks = [
             asyncio.create_task(_burst(w, acked, stop_at, f"w{i}")) for i, w in enumerate(writers)
@@ -180,7 +185,7 @@ async def test_sigkill_of_the_owner_mid_burst_loses_no_acked_op(tmp_path, redis_
         owner_proc.send_signal(signal.SIGKILL)
         killed_at = asyncio.get_running_loop().time()
         # An op sent after the kill is acked once another process has taken over.
-        await asyncio.wait_for(writers[0].submit({"type": "chat.post", "text": "after"}), 10)
+        await asyncio.wait_for(writers[1].submit({"type": "chat.post", "text": "after"}), 10)
         failover = asyncio.get_running_loop().time() - killed_at
         await asyncio.sleep(0.5)
         stop_at.set()
@@ -198,7 +203,7 @@ async def test_sigkill_of_the_owner_mid_burst_loses_no_acked_op(tmp_path, redis_
         print(f"failover {failover:.2f} s, {len(acked)} acked ops")
     finally:
         stop_at.set()
-        for client in (first, *writers, viewer):
+        for client in (*writers, viewer):
             await client.close()
         await stop(procs)
 
@@ -279,7 +284,8 @@ async def test_redis_killed_and_restarted_from_its_aof_loses_no_acked_op(tmp_pat
         await asyncio.sleep(1.0)
         assert len(acked) - before < 100  # nothing (beyond what was in flight) acked meanwhile
         redis.start()
-        await asyncio.wait_for(writers[1].submit({"type": "chat.post", "text": "back"}), 20)
+        # Edits resume (a client that reconnected meanwhile waits out its backoff, up to 10 s).
+        await asyncio.wait_for(writers[1].submit({"type": "chat.post", "text": "back"}), 45)
         stop_at.set()
         await asyncio.gather(*tasks)
         await settle(writers, timeout=20)
