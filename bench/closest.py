@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lattice_core.clean import clean_mesh  # noqa: E402
-from lattice_core.convert import read_dense  # noqa: E402
+from lattice_core.dense import read_dense  # noqa: E402
 from lattice_core.distance import ClosestPointQuery  # noqa: E402
 
 

@@ -35,7 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lattice_core.clean import clean_mesh  # noqa: E402
-from lattice_core.convert import convert_with_report, read_dense  # noqa: E402
+from lattice_core.convert import convert_with_report  # noqa: E402
+from lattice_core.dense import read_dense  # noqa: E402
 from lattice_core.distance import ClosestPointQuery, surface_distance  # noqa: E402
 
 DRACO_BITS = range(7, 15)

@@ -1,7 +1,6 @@
 """Dense mesh -> Lattice conversion on generated shapes: tolerance reached, topology kept,
 report consistent with the .lat bytes, clear errors for bad input, the CLI."""
 
-import importlib
 import json
 
 import numpy as np
@@ -10,12 +9,10 @@ import trimesh
 
 from lattice_core import LatticeMesh, LatticeMeshError, codec
 from lattice_core.cli import main
-from lattice_core.convert import convert, convert_with_report, read_dense
+from lattice_core.convert import convert, convert_with_report, hausdorff, search
+from lattice_core.convert.candidate import encode_fewest_bits
 from lattice_core.features import merge_quads, sharp_edges
 from tests.test_simplify import genus_two
-
-# lattice_core.convert is also the name of the function the package exports
-convert_module = importlib.import_module("lattice_core.convert")
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +47,7 @@ def test_sphere_reaches_the_tolerance_and_the_report_matches_the_file(sphere):
 
 def test_the_grid_coarsens_while_the_measured_rms_holds(sphere, monkeypatch):
     coarsened = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
-    monkeypatch.setattr(convert_module, "GRID_STEPS", 0)  # the proxy's grid alone
+    monkeypatch.setattr(search, "GRID_STEPS", 0)  # the proxy's grid alone
     proxy = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
     assert coarsened.report.reached and coarsened.report.rel_rms <= 1e-3
     assert coarsened.mesh.n_faces == proxy.mesh.n_faces
@@ -105,7 +102,7 @@ def sphere_with_a_spike():
 
 @pytest.mark.slow
 def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, monkeypatch):
-    monkeypatch.setattr(convert_module, "HAUSDORFF_STEPS", 0)  # no faces added: weights only
+    monkeypatch.setattr(hausdorff, "HAUSDORFF_STEPS", 0)  # no faces added: weights only
     first = convert_with_report(*sphere_with_a_spike, tolerance=3e-3, n_samples=10_000)
     bound = 0.5 * first.report.rel_hausdorff
 
@@ -115,7 +112,7 @@ def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, 
     sharpened = bounded(tolerance=3e-3)
     # A fixed face count keeps its count and is sharpened all the same.
     fixed = bounded(max_faces=sharpened.report.tries[0][0])
-    monkeypatch.setattr(convert_module, "SHARPEN_TRIALS", 0)
+    monkeypatch.setattr(hausdorff, "SHARPEN_TRIALS", 0)
     plain = bounded(tolerance=3e-3)
     assert np.all(plain.mesh.vertex_weights == 1)
     weights = sharpened.mesh.vertex_weights
@@ -247,21 +244,31 @@ def test_non_orientable_input_is_an_error():
         convert(v, np.array(faces), max_faces=24)
 
 
-def test_read_dense_formats_and_unreadable_files(tmp_path, torus):
-    mesh = trimesh.Trimesh(*torus, process=False)
-    for ext in ("stl", "obj", "ply", "off"):
-        path = tmp_path / f"t.{ext}"
-        mesh.export(path)
-        _, f = read_dense(path)
-        assert len(f) == len(torus[1])
-    garbage = tmp_path / "bad.ply"
-    garbage.write_bytes(b"ply\nformat nonsense\n\x00\x01")
-    with pytest.raises(LatticeMeshError, match=r"bad\.ply"):
-        read_dense(garbage)
-    with pytest.raises(LatticeMeshError, match="extension"):
-        read_dense(tmp_path / "x.xyz")
-    with pytest.raises(OSError):
-        read_dense(tmp_path / "missing.stl")
+def _sliver_lattice(corners: np.ndarray) -> LatticeMesh:
+    """A unit-size face that fixes the quantisation grid, and a sliver at ``corners``."""
+    big = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]])
+    return LatticeMesh(np.vstack([big, corners]), [[0, 1, 2], [3, 4, 5]])
+
+
+def test_the_encoded_bytes_decode_to_the_mesh_returned_with_them():
+    # On the 24-bit grid the sliver's third corner snaps onto the line through the other two
+    # (the decoder rejects the face), on the 23-bit grid it does not, and on coarser grids the
+    # whole sliver collapses: only 23 bits decode. With a budget no grid meets, the finest
+    # decodable grid is returned, its own bytes with it.
+    step = 1 / (2**24 - 1)
+    sliver = _sliver_lattice(
+        np.array([[0, 0, 0.5], [2, 2, 0.5], [0.93, 1.07, 0.5]]) * [step, step, 1]
+    )
+    data, bits, decoded = encode_fewest_bits(sliver, 0.0, None)
+    assert bits == 23
+    assert np.array_equal(codec.decode(data).vertices, decoded.vertices)
+    assert codec.decode_with_info(data)[1].position_bits == 23
+    # A sliver far below every grid step snaps flat on all of them: a clear error.
+    speck = _sliver_lattice(
+        np.array([[0.5, 0.5, 0.5], [0.5 + 1e-10, 0.5, 0.5], [0.5, 0.5 + 1e-10, 0.5]])
+    )
+    with pytest.raises(LatticeMeshError, match=r"no quantisation grid of 8\.\.24 bits"):
+        encode_fewest_bits(speck, 1.0, None)
 
 
 def test_cli_convert_writes_the_file_and_reports_json(tmp_path, torus, capsys):
@@ -275,6 +282,7 @@ def test_cli_convert_writes_the_file_and_reports_json(tmp_path, torus, capsys):
     assert report["lattice_faces"] <= 80
     assert "[convert]" in captured.err
     assert codec.decode(out.read_bytes()).n_vertices == report["lattice_vertices"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["torus.lat", "torus.stl"]  # no temp
     bad = tmp_path / "bad.obj"
     bad.write_text("v 0 0 0\nf 1 2 3\n")
     assert main(["convert", str(bad), "-o", str(out), "--faces", "80"]) == 2

@@ -1,0 +1,342 @@
+"""The conversion's entry points and its search over face counts (see :mod:`lattice_core.convert`).
+
+With a ``tolerance`` (wanted symmetric RMS distance relative to the input's bounding-box
+diagonal) the face count is searched: start coarse, predict the next count from the measured
+error (RMS falls about as 1/F on dense references), and stop at the first count that meets it.
+An error-driven second QEM pass then keeps more vertices where the first lattice was worst
+(:mod:`lattice_core.convert.hausdorff` also handles a Hausdorff bound). Last, the quantisation
+grid coarsens while the measured distances stay within the bounds (:func:`coarsest_grid`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from lattice_core import codec
+from lattice_core.clean import CleanReport, clean_mesh
+from lattice_core.convert.candidate import (
+    REPORT_TESSELLATION,
+    Candidate,
+    Search,
+    measure_distance,
+    within_bounds,
+)
+from lattice_core.convert.hausdorff import refine, sharpen_worst, tighten_hausdorff
+from lattice_core.dense import check_dense
+from lattice_core.distance import SurfaceDistance
+from lattice_core.features import sharp_edges
+from lattice_core.fit import DenseTarget, ProgressFn
+from lattice_core.mesh import LatticeMesh
+from lattice_core.simplify import QemHistory, simplify
+from lattice_core.topology import LatticeMeshError
+
+DEFAULT_TOLERANCE = 1e-3
+MIN_FACES = 24
+MAX_TRIES = 6
+SEARCH_CAP = 10_000  # largest lattice triangle count the tolerance search tries
+SMALL_INPUT = 2_000  # inputs up to this many faces may keep all of them
+# RMS relative to the diagonal times the face count, typical of the dense references
+# (fit-feasibility.md); only seeds the search.
+RMS_TIMES_FACES = 0.35
+# The coarsest grid: bisection on the logarithm of the grid step, between the chosen grid and
+# one GRID_RANGE times coarser, with one measurement per step; a step is kept when the
+# search's measurement is within GRID_MARGIN of the bounds (the report's finer measurement
+# differs by about 0.3 %, and it has the last word).
+GRID_STEPS = 5
+GRID_RANGE = 4.0
+GRID_MARGIN = 0.99
+
+
+@dataclass(frozen=True)
+class ConversionReport:
+    """Figures of one conversion (distances between the n = 8 tessellation and the input).
+
+    ``rms``/``hausdorff`` are in input units, ``rel_*`` relative to the input's bounding-box
+    diagonal. ``tries`` lists (triangle faces before quad merging, relative RMS) of the face
+    counts the tolerance search fitted. ``creases`` counts edges of weight 0, ``sharpened``
+    vertices of weight below 1. ``bytes`` is the encoded ``.lat`` size. ``reached``
+    is true when the RMS tolerance and the Hausdorff bound (if any) were both met.
+    """
+
+    lattice_vertices: int
+    lattice_faces: int
+    face_sizes: dict[int, int]
+    creases: int
+    sharpened: int
+    bytes: int
+    position_bits: int
+    rms: float
+    hausdorff: float
+    rel_rms: float
+    rel_hausdorff: float
+    mean: float
+    diagonal: float
+    seconds: float
+    tolerance: float | None
+    reached: bool
+    tries: tuple[tuple[int, float], ...]
+    clean: CleanReport = field(repr=False)
+    hausdorff_bound: float | None = None
+
+    def as_dict(self) -> dict:
+        out = asdict(self)
+        out["face_sizes"] = {str(k): v for k, v in self.face_sizes.items()}
+        out["tries"] = [list(t) for t in self.tries]
+        out["clean"] = self.clean.as_dict()
+        return out
+
+    def summary(self) -> str:
+        sizes = ", ".join(f"{k}-gons {v}" for k, v in sorted(self.face_sizes.items()))
+        return (
+            f"lattice {self.lattice_vertices} vertices, {self.lattice_faces} faces ({sizes}), "
+            f"{self.creases} crease edges, {self.sharpened} sharpened vertices\n"
+            f"{self.bytes} bytes ({self.position_bits}-bit positions)\n"
+            f"RMS {self.rel_rms * 100:.4f} % of diagonal ({self.rms:.4g}), "
+            f"Hausdorff {self.rel_hausdorff * 100:.4f} % ({self.hausdorff:.4g}), "
+            f"diagonal {self.diagonal:.4g}\n"
+            f"{self.seconds:.1f} s"
+        )
+
+
+@dataclass(frozen=True)
+class ConversionResult:
+    """The converted (decoded) Lattice mesh, its ``.lat`` bytes and the report."""
+
+    mesh: LatticeMesh
+    data: bytes
+    report: ConversionReport
+
+
+def convert(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tolerance: float | None = None,
+    max_faces: int | None = None,
+    *,
+    features: bool = True,
+    quads: bool = True,
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    hausdorff: float | None = None,
+) -> LatticeMesh:
+    """Convert a dense triangle mesh into a Lattice mesh; see :func:`convert_with_report`."""
+    return convert_with_report(
+        vertices,
+        faces,
+        tolerance,
+        max_faces,
+        features=features,
+        quads=quads,
+        progress=progress,
+        seed=seed,
+        hausdorff=hausdorff,
+    ).mesh
+
+
+def convert_with_report(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tolerance: float | None = None,
+    max_faces: int | None = None,
+    *,
+    features: bool = True,
+    quads: bool = True,
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    iterations: int = 8,
+    n_samples: int = 60_000,
+    keep: Literal["all", "largest"] = "all",
+    metadata: dict | None = None,
+    hausdorff: float | None = None,
+) -> ConversionResult:
+    """Convert a dense triangle mesh into a Lattice mesh and measure the result.
+
+    Args:
+        vertices: (V, 3) dense positions (any units; the report uses them).
+        faces: (F, 3) triangles (a soup is fine: cleaning merges and repairs).
+        tolerance: wanted symmetric RMS distance relative to the bounding-box diagonal
+            (e.g. 1e-3 = 0.1 %). The face count grows until the measured RMS meets it.
+        max_faces: upper bound on the lattice's triangle count before quad merging. Alone (no
+            tolerance) it is the count used; with a tolerance it caps the search.
+            With neither, ``tolerance`` defaults to 0.1 %.
+        features: turn dense sharp edges (dihedral > 50 deg) into creases (edge weight 0).
+        quads: merge flat, near-rectangular triangle pairs into quads.
+        progress: ``progress(stage, fraction)`` callback for long runs.
+        seed: seed of every sampler (results are deterministic for a given seed).
+        iterations: fitting iterations per face count.
+        n_samples: samples per side of the final METRO measurement.
+        keep: ``"all"`` components or the ``"largest"`` (see :func:`clean_mesh`).
+        metadata: extra entries for the ``.lat`` metadata map.
+        hausdorff: wanted maximum symmetric distance relative to the diagonal (e.g. 4e-3). When
+            the lattice that meets the RMS tolerance exceeds it, the vertices nearest the worst
+            points are sharpened (vertex weights 0.5 or 0.25); if that is not enough, the face
+            count grows with collapses steered toward the worst regions until it is met (or
+            the search cap). With ``max_faces`` alone the count is fixed: only the sharpening
+            applies.
+
+    Returns:
+        A :class:`ConversionResult`: the decoded mesh (what a ``.lat`` reader gets), its bytes and
+        the :class:`ConversionReport`.
+
+    Raises:
+        LatticeMeshError for empty or non-finite input, coordinates beyond
+        :data:`lattice_core.dense.MAX_COORDINATE`, bad indices, a non-orientable mesh, a
+        tolerance or Hausdorff bound outside (0, 1), or ``max_faces`` < 24.
+    """
+    t0 = time.perf_counter()
+    if tolerance is not None and not 0 < tolerance < 1:
+        raise LatticeMeshError(f"tolerance must be in (0, 1) (relative RMS), got {tolerance}")
+    if hausdorff is not None and not 0 < hausdorff < 1:
+        raise LatticeMeshError(f"hausdorff must be in (0, 1) (relative maximum), got {hausdorff}")
+    if max_faces is not None and max_faces < MIN_FACES:
+        raise LatticeMeshError(f"max_faces must be >= {MIN_FACES}, got {max_faces}")
+    if tolerance is None and max_faces is None:
+        tolerance = DEFAULT_TOLERANCE
+    report = progress or (lambda stage, fraction: None)
+
+    vertices, faces = check_dense(vertices, faces, "input mesh")
+    report("clean", 0.0)
+    cleaned = clean_mesh(vertices, faces, keep=keep)
+    v, f = np.asarray(cleaned.vertices), np.asarray(cleaned.faces)
+    if len(f) < 4:
+        raise LatticeMeshError(f"input mesh has only {len(f)} usable faces; need at least 4")
+    report("clean", 1.0)
+    dense = DenseTarget.build(v, f, seed=seed)
+    sharp = sharp_edges(v, f) if features else None
+    # Dense references get at most half their face count (a smooth surface cannot follow
+    # facets finer than that); small inputs such as control meshes may use all of it.
+    room = len(f) if len(f) <= SMALL_INPUT else max(len(f) // 2, SMALL_INPUT)
+    cap = min(max_faces or len(f), max(MIN_FACES, min(room, SEARCH_CAP)))
+    if tolerance is None:
+        start = min(int(max_faces or 0), len(f))
+        cap = start
+    else:
+        guess = RMS_TIMES_FACES / tolerance
+        start = int(np.clip(guess / 2, MIN_FACES, cap))
+    history = simplify(
+        v, f, min(start, len(f)), intermediate_faces=max(6 * start, 2000), progress=progress
+    )
+    search = Search(v, f, dense, sharp, quads, iterations, tolerance, metadata, seed)
+
+    def attempt(hist: QemHistory, n: int) -> Candidate:
+        report(f"faces {n}", 0.0)
+        candidate = search.candidate(hist, n, progress)
+        tries.append((n, candidate.distance.rel_rms))
+        return candidate
+
+    tries: list[tuple[int, float]] = []
+    best: Candidate | None = None
+    if tolerance is None:
+        best = attempt(history, start)
+    else:
+        closest: Candidate | None = None
+        failed, n, bisected = 0, start, False
+        for _ in range(MAX_TRIES):
+            if n > history.max_faces:
+                history = simplify(v, f, start, intermediate_faces=6 * n, progress=progress)
+            cand = attempt(history, n)
+            if cand.distance.rel_rms <= tolerance:
+                if best is None or len(cand.data) < len(best.data):
+                    best = cand
+                # One bisection toward the last failing count when the jump was large.
+                if failed and not bisected and n > 1.3 * failed:
+                    n, bisected = int(math.sqrt(failed * n)), True
+                    continue
+                break
+            if closest is None or cand.distance.rel_rms < closest.distance.rel_rms:
+                closest = cand
+            failed = max(failed, n)
+            if best is not None or n >= cap:
+                break
+            ratio = cand.distance.rel_rms / tolerance
+            n = min(cap, int(n * min(max(1.1 * ratio**1.1, 1.25), 3.0)))
+        best = best or closest
+    assert best is not None
+    refined = refine(best, history, search)
+    if (
+        refined.distance.rel_hausdorff < best.distance.rel_hausdorff
+        and refined.distance.rel_rms
+        <= (tolerance if tolerance is not None else 1.05 * best.distance.rel_rms)
+    ):
+        best = refined
+    if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
+        report("sharpen", 0.0)
+        best = sharpen_worst(best, search, hausdorff)
+        report("sharpen", 1.0)
+    if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
+        best = tighten_hausdorff(best, history, search, hausdorff, cap, report, tries)
+    report("grid", 0.0)
+    coarser = best if tolerance is None else coarsest_grid(best, search, hausdorff)
+    report("grid", 1.0)
+    report("measure", 0.0)
+    final = measure_distance(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
+    if coarser is not best:
+        # The report's measurement has the last word: keep the coarser grid only within bounds.
+        on_coarser = measure_distance(coarser.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
+        cap = None if hausdorff is None else max(hausdorff, final.rel_hausdorff)
+        if within_bounds(on_coarser, tolerance, cap):
+            best, final = coarser, on_coarser
+    report("measure", 1.0)
+    mesh = best.mesh
+    sizes = np.bincount(mesh.topology.face_sizes)
+    rep = ConversionReport(
+        lattice_vertices=mesh.n_vertices,
+        lattice_faces=mesh.n_faces,
+        face_sizes={int(k): int(c) for k, c in enumerate(sizes) if c},
+        creases=int((mesh.edge_weights == 0).sum()),
+        sharpened=int((mesh.vertex_weights < 1).sum()),
+        bytes=len(best.data),
+        position_bits=best.bits,
+        rms=final.rms,
+        hausdorff=final.hausdorff,
+        rel_rms=final.rel_rms,
+        rel_hausdorff=final.rel_hausdorff,
+        mean=final.mean,
+        diagonal=final.diagonal,
+        seconds=time.perf_counter() - t0,
+        tolerance=tolerance,
+        reached=(tolerance is None or final.rel_rms <= tolerance)
+        and (hausdorff is None or final.rel_hausdorff <= hausdorff),
+        tries=tuple(tries),
+        clean=cleaned.report,
+        hausdorff_bound=hausdorff,
+    )
+    return ConversionResult(mesh, best.data, rep)
+
+
+def coarsest_grid(best: Candidate, search: Search, hausdorff: float | None) -> Candidate:
+    """``best`` on the coarsest quantisation grid whose measured distances stay within bounds.
+
+    The grid of a candidate comes from a proxy: how far quantisation moves the tessellation's
+    vertices. The tolerance is about the distance to the data, which noise along the surface
+    hardly changes, so the proxy is conservative (on the mandible at 0.1 %, one bit coarser
+    still measured 0.099 %). Bisection on the logarithm of the grid step, GRID_STEPS
+    measurements; a grid is kept only with its RMS within GRID_MARGIN of the tolerance and,
+    with a Hausdorff bound, its Hausdorff distance within GRID_MARGIN of the larger of the
+    bound and ``best``'s own (a grid never undoes what the bound bought).
+    """
+    tolerance = search.tolerance
+    assert tolerance is not None
+    cap = None if hausdorff is None else max(hausdorff, best.distance.rel_hausdorff)
+
+    def within(distance: SurfaceDistance) -> bool:
+        return within_bounds(distance, tolerance, cap, GRID_MARGIN)
+
+    if not within(best.distance):
+        return best
+    fine = codec.position_error(best.fitted, position_bits=best.bits)
+    coarse = GRID_RANGE * fine
+    kept = best
+    for _ in range(GRID_STEPS):
+        middle = math.sqrt(fine * coarse)
+        trial = search.on_grid(best, middle)
+        if trial is not None and within(trial.distance) and len(trial.data) < len(kept.data):
+            fine, kept = middle, trial
+        else:
+            coarse = middle
+    return kept
