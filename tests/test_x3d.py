@@ -19,6 +19,7 @@ from lattice_core.io import MeshFileError
 from lattice_core.x3d import export_lattice, export_surface, import_lattice
 from tests import shapes
 from tests.test_codec import SHAPES, assert_same_connectivity, with_weights
+from tests.web_support import WEB, static_server
 
 ENCODINGS = (".x3d", ".x3dv", ".wrl")
 
@@ -150,6 +151,122 @@ def test_vrml_loads_in_vtk_importer(tmp_path, name):
     sizes = sorted(len(poly.get_cell(i).point_ids) for i in range(poly.n_cells))
     assert sizes == sorted(mesh.topology.face_sizes.tolist())
     assert np.allclose(poly.points, mesh.vertices, atol=1e-5 * mesh.diagonal)
+
+
+# -- X_ITE, a real X3D browser, in Chromium --------------------------------------------------
+
+X_ITE = WEB / "node_modules" / "x_ite" / "dist"
+X_ITE_PAGE = """<!doctype html><html><head><link rel="icon" href="data:,"></head>
+<body style="margin:0"><script src="/x_ite/x_ite.min.js"></script>
+<x3d-canvas id="view" src="/model/{name}" style="width:320px;height:240px;display:block"
+  splashScreen="false" notifications="false" contextMenu="false"></x3d-canvas>
+<script>
+  const view = document.getElementById("view");
+  // A few frames after the scene loads, so that it has been drawn.
+  view.addEventListener("load", () => setTimeout(() => (window.shown = "load"), 500));
+  view.addEventListener("error", () => (window.shown = "error"));
+</script></body></html>"""
+
+
+def _metre_model_far_from_the_origin() -> LatticeMesh:
+    """The demo jaw in metres (about 0.2 m across), 3 m to the side: what X3D's default camera,
+    10 m away on +z, shows as a few pixels."""
+    from lattice_core.demo import demo_model
+
+    mesh = demo_model()
+    return mesh.with_vertices(mesh.vertices * 1e-3 + [3.0, -1.0, 0.5])
+
+
+async def _x_ite_lit_fraction(browser, folder: Path, name: str) -> tuple[float, list[str]]:
+    """Load ``folder/name`` in X_ITE; (share of canvas pixels off the background, console
+    errors and page errors)."""
+    import io
+
+    from PIL import Image
+
+    (folder / "page.html").write_text(X_ITE_PAGE.format(name=name))
+    async with static_server({"/x_ite": X_ITE, "/model": folder}) as base:
+        page = await browser.new_page()
+        errors: list[str] = []
+        page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        try:
+            await page.goto(f"{base}/model/page.html")
+            await page.wait_for_function("window.shown !== undefined", timeout=60_000)
+            assert await page.evaluate("window.shown") == "load"
+            png = await page.locator("#view").screenshot()
+        finally:
+            await page.close()
+    (folder / f"{name}.png").write_bytes(png)
+    pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    lit = np.abs(pixels - pixels[0, 0]).sum(axis=2) > 30
+    return float(lit.mean()), errors
+
+
+@pytest.mark.browser
+@pytest.mark.asyncio(loop_scope="session")
+@pytest.mark.parametrize("kind", [*ENCODINGS, "surface.x3d"])
+async def test_x_ite_shows_the_exported_model_without_view_all(browser, tmp_path, kind):
+    if not (X_ITE / "x_ite.min.js").exists():
+        pytest.skip("clients/web/node_modules/x_ite is missing: run `npm ci` in clients/web")
+    mesh = _metre_model_far_from_the_origin()
+    path = tmp_path / f"jaw{kind if kind.startswith('.') else '_' + kind}"
+    if kind == "surface.x3d":
+        export_surface(round_mesh(mesh).tessellate(4), path, units="m")
+    else:
+        export_lattice(mesh, path, units="m")
+    text = path.read_text()
+    lit, errors = await _x_ite_lit_fraction(browser, tmp_path, path.name)
+    assert errors == []
+    assert lit > 0.03, lit
+    # The same file without its Viewpoint and NavigationInfo: the default camera barely sees it.
+    bare = tmp_path / f"bare_{path.name}"
+    bare.write_text(
+        "\n".join(
+            line
+            for line in text.splitlines()
+            if "Viewpoint" not in line and "NavigationInfo" not in line
+        )
+    )
+    unframed, errors = await _x_ite_lit_fraction(browser, tmp_path, bare.name)
+    assert errors == []
+    assert unframed < 0.1 * lit, (unframed, lit)
+
+
+def test_x3d_states_the_units_and_frames_the_model(tmp_path):
+    mesh = _metre_model_far_from_the_origin()
+    xml = export_lattice(mesh, tmp_path / "jaw.x3d", units="m").read_text()
+    root = ET.fromstring(xml)
+    unit = root.find("head/unit")
+    assert unit is not None and unit.attrib == {
+        "category": "length",
+        "name": "metre",
+        "conversionFactor": "1.0",
+    }
+    view = root.find("Scene/Viewpoint")
+    center = np.array(view.get("centerOfRotation").split(), dtype=float)
+    position = np.array(view.get("position").split(), dtype=float)
+    lo, hi = mesh.bounding_box
+    assert np.allclose(center, (lo + hi) / 2)
+    radius = np.linalg.norm(hi - lo) / 2
+    # On +z of the centre, far enough for the bounding sphere to fit the 45-degree view.
+    assert np.allclose(position[:2], center[:2])
+    assert position[2] - center[2] >= radius / np.sin(np.pi / 8)
+    near = float(root.find("Scene/NavigationInfo").get("avatarSize").split()[0]) / 2
+    assert near < 0.1 * (position[2] - center[2] - radius)
+    classic = export_lattice(mesh, tmp_path / "jaw.x3dv", units="mm").read_text()
+    assert "\nUNIT length millimetre 0.001\n" in classic
+    vrml = export_lattice(mesh, tmp_path / "jaw.wrl").read_text()
+    assert "UNIT" not in vrml and "centerOfRotation" not in vrml and "Viewpoint {" in vrml
+    with pytest.raises(MeshFileError, match="units='furlong' unknown"):
+        export_lattice(mesh, tmp_path / "jaw.x3d", units="furlong")
+    # lattice export takes them from the .lat file, unless told otherwise.
+    lat = tmp_path / "jaw.lat"
+    lat.write_bytes(codec.encode(mesh, units="m"))
+    assert cli_main(["export", str(lat), "-o", str(tmp_path / "cli.x3d")]) == 0
+    assert 'name="metre"' in (tmp_path / "cli.x3d").read_text()
+    assert cli_main(["export", str(lat), "-o", str(tmp_path / "cli.glb"), "--units", "mm"]) == 0
+    assert _read_glb(tmp_path / "cli.glb")[0]["nodes"][0]["scale"] == [0.001] * 3
 
 
 # -- import of files written elsewhere ----------------------------------------------------------

@@ -6,7 +6,12 @@ import argparse
 from pathlib import Path
 
 from lattice_core.io import MeshFileError
-from lattice_core.x3d.common import DEFAULT_TESSELLATION, LATTICE_EXTENSIONS, SURFACE_EXTENSIONS
+from lattice_core.x3d.common import (
+    DEFAULT_TESSELLATION,
+    LATTICE_EXTENSIONS,
+    SURFACE_EXTENSIONS,
+    UNIT_TO_METRES,
+)
 from lattice_core.x3d.lattice import export_lattice, import_lattice
 from lattice_core.x3d.surface import export_surface
 
@@ -32,6 +37,11 @@ def add_export(parser: argparse.ArgumentParser) -> None:
         help="tessellate with N segments per patch edge (default 8 for surface formats); "
         "with .x3d, -n writes the tessellated surface instead of the Lattice mesh",
     )
+    parser.add_argument(
+        "--units",
+        choices=sorted(UNIT_TO_METRES),
+        help="length unit of the positions (default: the .lat file's, else mm)",
+    )
     parser.set_defaults(func=_run_export)
 
 
@@ -55,16 +65,25 @@ def _run_export(args: argparse.Namespace) -> int:
             f"surface formats {surface_formats}",
         )
     source = Path(args.input)
-    mesh = import_lattice(source) if source.suffix.lower() in LATTICE_EXTENSIONS else load(source)
+    units = args.units or "mm"
+    if source.suffix.lower() == ".lat":
+        from lattice_core import codec
+
+        mesh, info = codec.decode_with_info(source.read_bytes())
+        units = args.units or info.units
+    elif source.suffix.lower() in LATTICE_EXTENSIONS:
+        mesh = import_lattice(source)
+    else:
+        mesh = load(source)
     if lattice_output:
-        export_lattice(mesh, out)
+        export_lattice(mesh, out, units=units)
         print(f"wrote {out}: Lattice mesh, {mesh.n_vertices} vertices, {mesh.n_faces} faces")
         return 0
     from lattice_core import round_mesh
 
     tri = round_mesh(mesh).tessellate(args.n or DEFAULT_TESSELLATION)
     if suffix in SURFACE_EXTENSIONS:
-        export_surface(tri, out)
+        export_surface(tri, out, units=units)
     else:
         write_triangles(tri, out)
     print(f"wrote {out}: {len(tri.faces)} triangles, {len(tri.vertices)} vertices")

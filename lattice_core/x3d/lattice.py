@@ -20,7 +20,11 @@ from lattice_core.x3d.common import (
     MESH_DEF,
     PROTO_FIELDS,
     PROTO_NAME,
+    Framing,
+    check_units,
     numbers,
+    unit_classic,
+    unit_xml,
     write_atomic,
 )
 from lattice_core.x3d.parse import ClassicParser, Node, Scene, parse_xml
@@ -41,10 +45,13 @@ def export_lattice(
         mesh: the Lattice mesh.
         path: output file; the extension picks the encoding (:data:`LATTICE_EXTENSIONS`).
         tessellation: suggested segments per patch edge for rounding viewers, >= 1.
-        units: length unit of the positions, recorded in the LatticeRounding node.
+        units: length unit of the positions (one of ``UNIT_TO_METRES``): recorded in the
+            LatticeRounding node and, in X3D (not VRML97), as the scene's length ``UNIT``.
 
-    The file is written to a temporary name and renamed. Raises MeshFileError for an unknown
-    extension or bad arguments, OSError when the file cannot be written.
+    The scene starts at a Viewpoint that frames the whole model, with a NavigationInfo scaled
+    to it (:class:`~lattice_core.x3d.common.Framing`). The file is written to a temporary name
+    and renamed. Raises MeshFileError for an unknown extension, unknown units or bad
+    arguments, OSError when the file cannot be written.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -54,9 +61,12 @@ def export_lattice(
         )
     if isinstance(tessellation, bool) or not isinstance(tessellation, int) or tessellation < 1:
         raise MeshFileError(path, f"tessellation={tessellation!r} must be an int >= 1")
+    check_units(path, units)
     fields = _rounding_fields(mesh, tessellation, units)
     text = (
-        _lattice_xml(mesh, fields) if suffix == ".x3d" else _lattice_classic(mesh, fields, suffix)
+        _lattice_xml(mesh, fields, units)
+        if suffix == ".x3d"
+        else _lattice_classic(mesh, fields, suffix, units)
     )
     write_atomic(path, text.encode("utf-8"))
     return path
@@ -100,11 +110,13 @@ def _classic_value(kind: str, value: Any) -> str:
     return str(value)
 
 
-def _lattice_xml(mesh: LatticeMesh, fields: dict[str, Any]) -> str:
+def _lattice_xml(mesh: LatticeMesh, fields: dict[str, Any], units: str) -> str:
     root = ET.Element("X3D", {"profile": "Immersive", "version": "3.3"})
     head = ET.SubElement(root, "head")
+    unit_xml(head, units)
     ET.SubElement(head, "meta", {"name": "generator", "content": "lattice-session"})
     scene = ET.SubElement(root, "Scene")
+    Framing.of(mesh.vertices).xml(scene)
     declare = ET.SubElement(scene, "ProtoDeclare", {"name": PROTO_NAME})
     interface = ET.SubElement(declare, "ProtoInterface")
     for name, (kind, default) in PROTO_FIELDS.items():
@@ -133,16 +145,17 @@ def _lattice_xml(mesh: LatticeMesh, fields: dict[str, Any]) -> str:
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
 
-def _lattice_classic(mesh: LatticeMesh, fields: dict[str, Any], suffix: str) -> str:
+def _lattice_classic(mesh: LatticeMesh, fields: dict[str, Any], suffix: str, units: str) -> str:
     vrml97 = suffix == ".wrl"
     access = "field" if vrml97 else "initializeOnly"
     lines = ["#VRML V2.0 utf8"] if vrml97 else ["#X3D V3.3 utf8", "PROFILE Immersive"]
     if not vrml97:
-        lines.append('META "generator" "lattice-session"')
+        lines += [unit_classic(units), 'META "generator" "lattice-session"']
     lines.append(f"PROTO {PROTO_NAME} [")
     for name, (kind, default) in PROTO_FIELDS.items():
         lines.append(f"  {access} {kind} {name} {_classic_value(kind, default)}")
     lines.append("] { Group { } }")
+    lines += Framing.of(mesh.vertices).classic(vrml97)
     instance = " ".join(
         f"{name} {_classic_value(kind, fields[name])}" for name, (kind, _) in PROTO_FIELDS.items()
     )

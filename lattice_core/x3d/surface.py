@@ -12,7 +12,16 @@ from pathlib import Path
 import numpy as np
 
 from lattice_core.io import MeshFileError, TriangleMeshLike
-from lattice_core.x3d.common import COLOR, SURFACE_EXTENSIONS, UNIT_TO_METRES, numbers, write_atomic
+from lattice_core.x3d.common import (
+    COLOR,
+    SURFACE_EXTENSIONS,
+    UNIT_TO_METRES,
+    Framing,
+    check_units,
+    numbers,
+    unit_xml,
+    write_atomic,
+)
 
 # -- tessellated surfaces ----------------------------------------------------------------------
 
@@ -27,9 +36,11 @@ def export_surface(
             ``render_arrays()`` method (LatticeSurface tessellations) is preferred when present,
             so creases keep split normals. Missing normals are computed (area weighted).
         path: ``.glb`` (binary glTF 2.0) or ``.x3d`` (X3D XML IndexedTriangleSet).
-        units: model length unit; the glTF node scale converts it to metres (glTF's unit).
+        units: model length unit; the glTF node scale converts it to metres (glTF's unit), X3D
+            gets it as the scene's length ``UNIT``.
 
-    The file is written to a temporary name and renamed. Raises MeshFileError for an unknown
+    X3D files start at a Viewpoint framing the surface (see :func:`export_lattice`). The file
+    is written to a temporary name and renamed. Raises MeshFileError for an unknown
     extension, unknown units or invalid arrays; OSError when the file cannot be written.
     """
     path = Path(path)
@@ -38,15 +49,12 @@ def export_surface(
         raise MeshFileError(
             path, f"cannot export a surface as {suffix!r}; expected {SURFACE_EXTENSIONS}"
         )
-    if units not in UNIT_TO_METRES:
-        raise MeshFileError(
-            path, f"units={units!r} unknown; expected one of {sorted(UNIT_TO_METRES)}"
-        )
+    check_units(path, units)
     vertices, normals, faces = _surface_arrays(tri_mesh, path)
     if suffix == ".glb":
         data = _glb(vertices, normals, faces, UNIT_TO_METRES[units])
     else:
-        data = _triangle_set_xml(vertices, normals, faces).encode("utf-8")
+        data = _triangle_set_xml(vertices, normals, faces, units).encode("utf-8")
     write_atomic(path, data)
     return path
 
@@ -162,12 +170,16 @@ def _glb(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, scale: fl
     )
 
 
-def _triangle_set_xml(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray) -> str:
+def _triangle_set_xml(
+    vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, units: str
+) -> str:
     root = ET.Element("X3D", {"profile": "Interchange", "version": "3.3"})
-    ET.SubElement(
-        ET.SubElement(root, "head"), "meta", {"name": "generator", "content": "lattice-session"}
-    )
-    shape = ET.SubElement(ET.SubElement(root, "Scene"), "Shape")
+    head = ET.SubElement(root, "head")
+    unit_xml(head, units)
+    ET.SubElement(head, "meta", {"name": "generator", "content": "lattice-session"})
+    scene = ET.SubElement(root, "Scene")
+    Framing.of(vertices).xml(scene)
+    shape = ET.SubElement(scene, "Shape")
     ET.SubElement(ET.SubElement(shape, "Appearance"), "Material", {"diffuseColor": numbers(COLOR)})
     its = ET.SubElement(
         shape,
