@@ -259,7 +259,7 @@ def test_the_encoded_bytes_decode_to_the_mesh_returned_with_them():
     sliver = _sliver_lattice(
         np.array([[0, 0, 0.5], [2, 2, 0.5], [0.93, 1.07, 0.5]]) * [step, step, 1]
     )
-    data, bits, decoded = encode_fewest_bits(sliver, 0.0, None)
+    data, bits, decoded = encode_fewest_bits(sliver, 0.0, {})
     assert bits == 23
     assert np.array_equal(codec.decode(data).vertices, decoded.vertices)
     assert codec.decode_with_info(data)[1].position_bits == 23
@@ -268,7 +268,68 @@ def test_the_encoded_bytes_decode_to_the_mesh_returned_with_them():
         np.array([[0.5, 0.5, 0.5], [0.5 + 1e-10, 0.5, 0.5], [0.5, 0.5 + 1e-10, 0.5]])
     )
     with pytest.raises(LatticeMeshError, match=r"no quantisation grid of 8\.\.24 bits"):
-        encode_fewest_bits(speck, 1.0, None)
+        encode_fewest_bits(speck, 1.0, {})
+
+
+@pytest.fixture(scope="module")
+def small_sphere():
+    """320 faces: few enough that the search may use all of them, and soon hits its cap."""
+    s = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    return np.asarray(s.vertices), np.asarray(s.faces)
+
+
+def test_a_budget_out_of_reach_says_so_and_why(small_sphere):
+    result = convert_with_report(*small_sphere, tolerance=1e-6, n_samples=10_000)
+    rep = result.report
+    assert not rep.reached and rep.rel_rms > 1e-6
+    assert rep.reason.startswith("RMS ") and "cap of 320 lattice triangles" in rep.reason
+    assert max(n for n, _ in rep.tries) == 320  # it went all the way to the cap
+    capped = convert_with_report(*small_sphere, tolerance=1e-6, max_faces=60, n_samples=10_000)
+    assert "cap of 60 lattice triangles (max_faces)" in capped.report.reason
+    # A Hausdorff bound out of reach grows the count to the cap too, and says so.
+    bounded = convert_with_report(
+        *small_sphere, tolerance=5e-3, hausdorff=1e-6, max_faces=100, n_samples=10_000
+    ).report
+    assert not bounded.reached and bounded.rel_rms <= 5e-3
+    assert bounded.reason.startswith("Hausdorff distance ") and "(max_faces)" in bounded.reason
+    assert max(n for n, _ in bounded.tries) == 100
+    reached = convert_with_report(*small_sphere, tolerance=5e-3, n_samples=10_000).report
+    assert reached.reached and reached.reason == ""
+
+
+def test_cli_writes_nothing_when_a_bound_is_not_reached(tmp_path, small_sphere, capsys):
+    src = tmp_path / "sphere.stl"
+    trimesh.Trimesh(*small_sphere, process=False).export(src)
+    out = tmp_path / "sphere.lat"
+    out.write_bytes(b"an older file")
+    args = ["convert", str(src), "-o", str(out), "--tolerance", "1e-6"]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "not reached: RMS <= 1e-06 (of the diagonal) asked" in err
+    assert "cap of 320 lattice triangles" in err and "Nothing written" in err
+    assert out.read_bytes() == b"an older file"
+    assert main([*args, "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["output"] is None and not report["reached"] and report["reason"]
+    assert main([*args, "--best-effort"]) == 0
+    assert "Written all the same" in capsys.readouterr().err
+    assert codec.decode_with_info(out.read_bytes())[1].units == "mm"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sphere.lat", "sphere.stl"]
+
+
+def test_units_go_into_the_file_and_the_report(tmp_path, small_sphere, capsys):
+    src = tmp_path / "sphere.obj"
+    trimesh.Trimesh(small_sphere[0] / 1000, small_sphere[1], process=False).export(src)
+    out = tmp_path / "sphere.lat"
+    assert main(["convert", str(src), "-o", str(out), "--faces", "80", "--units", "m"]) == 0
+    captured = capsys.readouterr()
+    assert codec.decode_with_info(out.read_bytes())[1].units == "m"
+    assert "units: m\n" in captured.err
+    assert " m), Hausdorff " in captured.out and "diagonal 0.03" in captured.out
+    assert main(["convert", str(src), "-o", str(out), "--faces", "80"]) == 0
+    assert "units: mm (the default; --units says otherwise)" in capsys.readouterr().err
+    with pytest.raises(LatticeMeshError, match="units='furlong' unknown"):
+        convert_with_report(*small_sphere, max_faces=80, units="furlong")
 
 
 def test_cli_convert_writes_the_file_and_reports_json(tmp_path, torus, capsys):

@@ -69,7 +69,7 @@ class Search:
     quads: bool
     iterations: int
     tolerance: float | None
-    metadata: dict | None
+    header: dict  # codec.encode's metadata and units
     seed: int
 
     def candidate(
@@ -99,7 +99,7 @@ class Search:
         budget = quantisation_budget(self.tolerance, fit_rms(fitted, self.dense, self.seed))
         canonical = codec.canonical_order(fitted)
         max_moved = budget * self.dense.diagonal
-        data, bits, decoded = encode_fewest_bits(canonical, max_moved, self.metadata)
+        data, bits, decoded = encode_fewest_bits(canonical, max_moved, self.header)
         distance = (measure or self.measure)(decoded)
         return Candidate(n_faces, canonical, decoded, data, bits, distance)
 
@@ -109,7 +109,7 @@ class Search:
     def on_grid(self, candidate: Candidate, max_error: float) -> Candidate | None:
         """``candidate``'s lattice on the grid whose vertex error is ``max_error`` (model
         units), measured; None where the grid snaps a thin control face flat."""
-        data = codec.encode(candidate.fitted, tolerance=max_error, metadata=self.metadata)
+        data = codec.encode(candidate.fitted, tolerance=max_error, **self.header)
         try:
             decoded, info = codec.decode_with_info(data)
         except codec.CodecError:
@@ -166,7 +166,7 @@ def quantisation_budget(tolerance: float | None, fit_rms: float) -> float:
 
 
 def encode_fewest_bits(
-    canonical: LatticeMesh, max_moved: float, metadata: dict | None
+    canonical: LatticeMesh, max_moved: float, header: dict
 ) -> tuple[bytes, int, LatticeMesh]:
     """Fewest position bits whose quantisation moves the surface by <= ``max_moved`` (RMS).
 
@@ -178,7 +178,7 @@ def encode_fewest_bits(
     Args:
         canonical: the lattice, in canonical order.
         max_moved: RMS displacement allowed, in model units.
-        metadata: the ``.lat`` metadata map.
+        header: keyword arguments of :func:`lattice_core.codec.encode` (metadata, units).
 
     Returns:
         (the bytes, their position bits, the mesh they decode to). Without a grid within
@@ -191,7 +191,7 @@ def encode_fewest_bits(
     reference = T @ canonical.vertices
     best: tuple[float, bytes, int, LatticeMesh] | None = None
     for bits in range(MIN_POSITION_BITS, MAX_POSITION_BITS + 1):
-        data = codec.encode(canonical, position_bits=bits, metadata=metadata)
+        data = codec.encode(canonical, position_bits=bits, **header)
         try:
             decoded = codec.decode(data)
         except codec.CodecError:

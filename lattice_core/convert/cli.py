@@ -1,4 +1,9 @@
-"""``lattice convert``: a dense mesh file in, a ``.lat`` file out, the report on the terminal."""
+"""``lattice convert``: a dense mesh file in, a ``.lat`` file out, the report on the terminal.
+
+A bound asked for (``--tolerance``, ``--hausdorff``) is met, or the command writes nothing,
+says the closest it reached and what stopped it, and exits with :data:`EXIT_NOT_REACHED`
+(``--best-effort`` writes the closest lattice all the same).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,10 @@ from lattice_core.atomic import atomic_write
 from lattice_core.convert.search import MIN_FACES, convert_with_report
 from lattice_core.dense import DENSE_EXTENSIONS, read_dense
 from lattice_core.topology import LatticeMeshError
+from lattice_core.units import DEFAULT_UNITS, UNIT_TO_METRES
+
+#: Exit status when a bound asked for is not reached (input errors exit with 2).
+EXIT_NOT_REACHED = 1
 
 
 def add_parser(parser: argparse.ArgumentParser) -> None:
@@ -35,6 +44,18 @@ def add_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-quads", action="store_true", help="keep an all-triangle lattice")
     parser.add_argument(
         "--keep", choices=("all", "largest"), default="all", help="components to keep"
+    )
+    parser.add_argument(
+        "--units",
+        choices=sorted(UNIT_TO_METRES),
+        default=DEFAULT_UNITS,
+        help=f"length unit of the input's coordinates (default {DEFAULT_UNITS}); the .lat file "
+        "records it and the report's distances are in it",
+    )
+    parser.add_argument(
+        "--best-effort",
+        action="store_true",
+        help="write the closest lattice even when a bound is not reached (exit status 0)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the samplers")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -84,20 +105,35 @@ def _run_convert(args: argparse.Namespace) -> int:
         keep=args.keep,
         metadata={"source": Path(args.input).name},
         hausdorff=args.hausdorff,
+        units=args.units,
     )
-    atomic_write(args.output, result.data)
     report = result.report
+    # A bound asked for is a bound met: a lattice that misses one is written only on request.
+    write = report.reached or args.best_effort
+    if write:
+        atomic_write(args.output, result.data)
     if args.json:
-        print(json.dumps({"output": str(args.output), **report.as_dict()}))
+        print(json.dumps({"output": str(args.output) if write else None, **report.as_dict()}))
     else:
         print(report.clean.summary(), file=sys.stderr)
-        print(f"wrote {args.output}")
+        default = " (the default; --units says otherwise)" if args.units == DEFAULT_UNITS else ""
+        print(f"units: {args.units}{default}", file=sys.stderr)
+        print(f"wrote {args.output}" if write else f"{args.output} not written")
         print(report.summary())
-        if not report.reached:
-            print(
-                f"warning: tolerance {report.tolerance} / Hausdorff bound "
-                f"{report.hausdorff_bound} not reached (RMS {report.rel_rms:.3g}, Hausdorff "
-                f"{report.rel_hausdorff:.3g}); raise --faces cap or loosen them",
-                file=sys.stderr,
-            )
-    return 0
+    if report.reached:
+        return 0
+    asked = [f"RMS <= {report.tolerance:g}"] if report.tolerance is not None else []
+    if report.hausdorff_bound is not None:
+        asked.append(f"Hausdorff <= {report.hausdorff_bound:g}")
+    print(
+        f"lattice convert: not reached: {' and '.join(asked)} (of the diagonal) asked; the "
+        f"closest lattice has RMS {report.rel_rms:.4g} and Hausdorff "
+        f"{report.rel_hausdorff:.4g} in {report.bytes} bytes; stopped by {report.reason}. "
+        + (
+            "Written all the same (--best-effort)."
+            if args.best_effort
+            else "Nothing written: loosen the bounds, or --best-effort writes the closest."
+        ),
+        file=sys.stderr,
+    )
+    return 0 if args.best_effort else EXIT_NOT_REACHED

@@ -32,11 +32,14 @@ from lattice_core.surface import round_mesh
 # Second pass: quadrics of dense vertices scaled by 1 + (error / rms)^4 (see :func:`refine`);
 # on the mandible, calcaneus and vertebra (F = 400) it cut Hausdorff by 6-35 % at equal RMS.
 IMPORTANCE_POWER = 4.0
-# With a Hausdorff bound: grow the face count by this factor per step, up to HAUSDORFF_STEPS
-# steps, re-running the collapses with importance from every lattice tried so far (on the
-# mandible, 432 -> 655 faces took the Hausdorff distance from 0.69 % to 0.39 % of the diagonal).
+# With a Hausdorff bound: grow the face count, re-running the collapses with importance from
+# every lattice tried so far (on the mandible, 432 -> 655 faces took the Hausdorff distance
+# from 0.69 % to 0.39 % of the diagonal). Each step predicts the count from the distance still
+# to go, taking it to fall as 1 / faces (fit-feasibility.md: F^-1 on the dense references),
+# between HAUSDORFF_GROWTH and HAUSDORFF_MAX_GROWTH per step; the last step is the cap itself.
 HAUSDORFF_GROWTH = 1.15
-HAUSDORFF_STEPS = 8
+HAUSDORFF_MAX_GROWTH = 2.0
+HAUSDORFF_STEPS = 12
 # With a Hausdorff bound, before (and with) more faces: the vertex nearest the worst point is
 # sharpened one step down SHARPEN_LADDER (its vertex weight; the surface then passes closer to
 # it) and the lattice refitted, kept when the Hausdorff distance falls. On the vertebra's 0.1 %
@@ -77,16 +80,20 @@ def tighten_hausdorff(
     cap: int,
     report: ProgressFn,
     tries: list[tuple[int, float]],
-) -> Candidate:
+) -> tuple[Candidate, bool]:
     """More faces, spent where the worst errors are, until the Hausdorff bound is met.
 
-    Each step grows the face count by HAUSDORFF_GROWTH and re-runs the collapses with quadrics
-    scaled by the largest importance any lattice tried so far gave each dense vertex (a fresh
-    map alone lets a fixed region fall back). The first count within the bound (and the RMS
-    tolerance) may overshoot by up to that factor, so one count halfway back (geometrically) is
-    tried too and kept if it is within the bounds and smaller. Every new lattice is sharpened
-    (:func:`sharpen_worst`) before it is judged. Without any count within the bound, returns
-    the candidate with the smallest Hausdorff distance.
+    Each step grows the face count (see HAUSDORFF_GROWTH) and re-runs the collapses with
+    quadrics scaled by the largest importance any lattice tried so far gave each dense vertex
+    (a fresh map alone lets a fixed region fall back). The first count within the bound (and
+    the RMS tolerance) may overshoot, so one count halfway back (geometrically) is tried too and
+    kept if it is within the bounds and smaller. Every new lattice is sharpened
+    (:func:`sharpen_worst`) before it is judged.
+
+    Returns:
+        (the first candidate within the bounds, True), or, when ``cap`` faces or
+        HAUSDORFF_STEPS steps did not reach them, (the one with the smallest Hausdorff
+        distance, False).
     """
     v, f, tolerance = search.v, search.f, search.tolerance
     importance = np.ones(len(v))
@@ -108,9 +115,11 @@ def tighten_hausdorff(
     candidate, closest = best, best
     failed = n = best.tri_faces
     for step in range(HAUSDORFF_STEPS):
-        n = int(n * HAUSDORFF_GROWTH)
-        if n > cap:
-            break
+        to_go = candidate.distance.rel_hausdorff / hausdorff
+        growth = min(max(1.05 * to_go, HAUSDORFF_GROWTH), HAUSDORFF_MAX_GROWTH)
+        n = min(int(n * growth), cap)
+        if n <= failed:
+            break  # at the cap already
         report("hausdorff", step / HAUSDORFF_STEPS)
         importance = np.maximum(importance, error_importance(candidate.mesh, v))
         candidate = collapsed_to(n)
@@ -118,15 +127,15 @@ def tighten_hausdorff(
             closest = candidate
         if within(candidate):
             middle = int(math.sqrt(failed * n))
-            if failed < middle < n:
+            if failed < middle < n and n > 1.1 * failed:
                 trial = collapsed_to(middle)
                 if within(trial) and len(trial.data) < len(candidate.data):
                     candidate = trial
             report("hausdorff", 1.0)
-            return candidate
+            return candidate, True
         failed = n
     report("hausdorff", 1.0)
-    return closest
+    return closest, False
 
 
 def sharpen_worst(best: Candidate, search: Search, hausdorff: float) -> Candidate:

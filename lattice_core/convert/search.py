@@ -10,6 +10,7 @@ grid coarsens while the measured distances stay within the bounds (:func:`coarse
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,10 +35,12 @@ from lattice_core.fit import DenseTarget, ProgressFn
 from lattice_core.mesh import LatticeMesh
 from lattice_core.simplify import QemHistory, simplify
 from lattice_core.topology import LatticeMeshError
+from lattice_core.units import DEFAULT_UNITS, unknown_units
 
 DEFAULT_TOLERANCE = 1e-3
 MIN_FACES = 24
-MAX_TRIES = 6
+MAX_TRIES = 12  # face counts per RMS search (the cap usually ends it first)
+REPORT_RETRIES = 2  # searches aimed lower when the report's measurement misses a bound
 SEARCH_CAP = 10_000  # largest lattice triangle count the tolerance search tries
 SMALL_INPUT = 2_000  # inputs up to this many faces may keep all of them
 # RMS relative to the diagonal times the face count, typical of the dense references
@@ -56,11 +59,13 @@ GRID_MARGIN = 0.99
 class ConversionReport:
     """Figures of one conversion (distances between the n = 8 tessellation and the input).
 
-    ``rms``/``hausdorff`` are in input units, ``rel_*`` relative to the input's bounding-box
-    diagonal. ``tries`` lists (triangle faces before quad merging, relative RMS) of the face
-    counts the tolerance search fitted. ``creases`` counts edges of weight 0, ``sharpened``
-    vertices of weight below 1. ``bytes`` is the encoded ``.lat`` size. ``reached``
-    is true when the RMS tolerance and the Hausdorff bound (if any) were both met.
+    ``rms``/``hausdorff``/``mean``/``diagonal`` are in ``units`` (the input's, which the
+    ``.lat`` header records), ``rel_*`` relative to the input's bounding-box diagonal.
+    ``tries`` lists (triangle faces before quad merging, relative RMS) of the face counts the
+    search fitted. ``creases`` counts edges of weight 0, ``sharpened`` vertices of weight below
+    1. ``bytes`` is the encoded ``.lat`` size. ``reached`` is true when the RMS tolerance and
+    the Hausdorff bound (if any) were both met, as this report measures them; otherwise
+    ``reason`` says what stopped the search (and the mesh is the closest it found).
     """
 
     lattice_vertices: int
@@ -82,6 +87,8 @@ class ConversionReport:
     tries: tuple[tuple[int, float], ...]
     clean: CleanReport = field(repr=False)
     hausdorff_bound: float | None = None
+    units: str = DEFAULT_UNITS
+    reason: str = ""
 
     def as_dict(self) -> dict:
         out = asdict(self)
@@ -96,9 +103,9 @@ class ConversionReport:
             f"lattice {self.lattice_vertices} vertices, {self.lattice_faces} faces ({sizes}), "
             f"{self.creases} crease edges, {self.sharpened} sharpened vertices\n"
             f"{self.bytes} bytes ({self.position_bits}-bit positions)\n"
-            f"RMS {self.rel_rms * 100:.4f} % of diagonal ({self.rms:.4g}), "
-            f"Hausdorff {self.rel_hausdorff * 100:.4f} % ({self.hausdorff:.4g}), "
-            f"diagonal {self.diagonal:.4g}\n"
+            f"RMS {self.rel_rms * 100:.4f} % of diagonal ({self.rms:.4g} {self.units}), "
+            f"Hausdorff {self.rel_hausdorff * 100:.4f} % ({self.hausdorff:.4g} {self.units}), "
+            f"diagonal {self.diagonal:.4g} {self.units}\n"
             f"{self.seconds:.1f} s"
         )
 
@@ -153,11 +160,12 @@ def convert_with_report(
     keep: Literal["all", "largest"] = "all",
     metadata: dict | None = None,
     hausdorff: float | None = None,
+    units: str = DEFAULT_UNITS,
 ) -> ConversionResult:
     """Convert a dense triangle mesh into a Lattice mesh and measure the result.
 
     Args:
-        vertices: (V, 3) dense positions (any units; the report uses them).
+        vertices: (V, 3) dense positions, in ``units``.
         faces: (F, 3) triangles (a soup is fine: cleaning merges and repairs).
         tolerance: wanted symmetric RMS distance relative to the bounding-box diagonal
             (e.g. 1e-3 = 0.1 %). The face count grows until the measured RMS meets it.
@@ -178,6 +186,8 @@ def convert_with_report(
             count grows with collapses steered toward the worst regions until it is met (or
             the search cap). With ``max_faces`` alone the count is fixed: only the sharpening
             applies.
+        units: length unit of the positions (one of :data:`lattice_core.units.UNIT_TO_METRES`):
+            the ``.lat`` header records it and the report's distances are in it.
 
     Returns:
         A :class:`ConversionResult`: the decoded mesh (what a ``.lat`` reader gets), its bytes and
@@ -195,6 +205,8 @@ def convert_with_report(
         raise LatticeMeshError(f"hausdorff must be in (0, 1) (relative maximum), got {hausdorff}")
     if max_faces is not None and max_faces < MIN_FACES:
         raise LatticeMeshError(f"max_faces must be >= {MIN_FACES}, got {max_faces}")
+    if unknown_units(units):
+        raise LatticeMeshError(unknown_units(units))
     if tolerance is None and max_faces is None:
         tolerance = DEFAULT_TOLERANCE
     report = progress or (lambda stage, fraction: None)
@@ -213,75 +225,45 @@ def convert_with_report(
     room = len(f) if len(f) <= SMALL_INPUT else max(len(f) // 2, SMALL_INPUT)
     cap = min(max_faces or len(f), max(MIN_FACES, min(room, SEARCH_CAP)))
     if tolerance is None:
-        start = min(int(max_faces or 0), len(f))
-        cap = start
+        cap = start = min(int(max_faces or 0), len(f))
+        cap_reason = f"the face count is fixed at {cap} (max_faces without a tolerance)"
     else:
-        guess = RMS_TIMES_FACES / tolerance
-        start = int(np.clip(guess / 2, MIN_FACES, cap))
+        start = int(np.clip(RMS_TIMES_FACES / tolerance / 2, MIN_FACES, cap))
+        cap_reason = f"the search's cap of {cap} lattice triangles (" + (
+            "max_faces)"
+            if max_faces is not None and cap == max_faces
+            else f"half the input's {len(f)} faces)"
+            if cap == room
+            else f"at most {SEARCH_CAP})"
+        )
     history = simplify(
         v, f, min(start, len(f)), intermediate_faces=max(6 * start, 2000), progress=progress
     )
-    search = Search(v, f, dense, sharp, quads, iterations, tolerance, metadata, seed)
-
-    def attempt(hist: QemHistory, n: int) -> Candidate:
-        report(f"faces {n}", 0.0)
-        candidate = search.candidate(hist, n, progress)
-        tries.append((n, candidate.distance.rel_rms))
-        return candidate
-
+    header = {"metadata": metadata, "units": units}
+    search = Search(v, f, dense, sharp, quads, iterations, tolerance, header, seed)
     tries: list[tuple[int, float]] = []
-    best: Candidate | None = None
-    if tolerance is None:
-        best = attempt(history, start)
-    else:
-        closest: Candidate | None = None
-        failed, n, bisected = 0, start, False
-        for _ in range(MAX_TRIES):
-            if n > history.max_faces:
-                history = simplify(v, f, start, intermediate_faces=6 * n, progress=progress)
-            cand = attempt(history, n)
-            if cand.distance.rel_rms <= tolerance:
-                if best is None or len(cand.data) < len(best.data):
-                    best = cand
-                # One bisection toward the last failing count when the jump was large.
-                if failed and not bisected and n > 1.3 * failed:
-                    n, bisected = int(math.sqrt(failed * n)), True
-                    continue
-                break
-            if closest is None or cand.distance.rel_rms < closest.distance.rel_rms:
-                closest = cand
-            failed = max(failed, n)
-            if best is not None or n >= cap:
-                break
-            ratio = cand.distance.rel_rms / tolerance
-            n = min(cap, int(n * min(max(1.1 * ratio**1.1, 1.25), 3.0)))
-        best = best or closest
-    assert best is not None
-    refined = refine(best, history, search)
-    if (
-        refined.distance.rel_hausdorff < best.distance.rel_hausdorff
-        and refined.distance.rel_rms
-        <= (tolerance if tolerance is not None else 1.05 * best.distance.rel_rms)
-    ):
-        best = refined
-    if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
-        report("sharpen", 0.0)
-        best = sharpen_worst(best, search, hausdorff)
-        report("sharpen", 1.0)
-    if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
-        best = tighten_hausdorff(best, history, search, hausdorff, cap, report, tries)
-    report("grid", 0.0)
-    coarser = best if tolerance is None else coarsest_grid(best, search, hausdorff)
-    report("grid", 1.0)
-    report("measure", 0.0)
-    final = measure_distance(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
-    if coarser is not best:
-        # The report's measurement has the last word: keep the coarser grid only within bounds.
-        on_coarser = measure_distance(coarser.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
-        cap = None if hausdorff is None else max(hausdorff, final.rel_hausdorff)
-        if within_bounds(on_coarser, tolerance, cap):
-            best, final = coarser, on_coarser
-    report("measure", 1.0)
+    faces = _FaceSearch(search, history, start, cap, report, progress, tries)
+    aim_rms, aim_hausdorff = tolerance, hausdorff
+    for _ in range(1 + REPORT_RETRIES):
+        best, stop = faces.run(aim_rms, aim_hausdorff)
+        final, best = _finish(best, search, faces.aimed(aim_rms), aim_hausdorff, n_samples, report)
+        if within_bounds(final, tolerance, hausdorff) or stop:
+            break
+        # The report's measurement (finer tessellation, more samples) misses a bound that the
+        # search's met: aim below it by the margin it missed by, and search again.
+        if tolerance is not None and final.rel_rms > tolerance:
+            aim_rms = aim_rms * 0.98 * tolerance / final.rel_rms
+        if hausdorff is not None and final.rel_hausdorff > hausdorff:
+            aim_hausdorff = aim_hausdorff * 0.98 * hausdorff / final.rel_hausdorff
+    reached = within_bounds(final, tolerance, hausdorff)
+    reason = ""
+    if not reached:
+        reason = (
+            f"{stop}: {cap_reason}"
+            if stop
+            else f"the report's measurement (n = {REPORT_TESSELLATION}, {n_samples} samples per "
+            f"side) stayed outside the bounds after {1 + REPORT_RETRIES} searches aimed below them"
+        )
     mesh = best.mesh
     sizes = np.bincount(mesh.topology.face_sizes)
     rep = ConversionReport(
@@ -300,13 +282,129 @@ def convert_with_report(
         diagonal=final.diagonal,
         seconds=time.perf_counter() - t0,
         tolerance=tolerance,
-        reached=(tolerance is None or final.rel_rms <= tolerance)
-        and (hausdorff is None or final.rel_hausdorff <= hausdorff),
+        reached=reached,
         tries=tuple(tries),
         clean=cleaned.report,
         hausdorff_bound=hausdorff,
+        units=units,
+        reason=reason,
     )
     return ConversionResult(mesh, best.data, rep)
+
+
+@dataclass(eq=False)
+class _FaceSearch:
+    """The search over face counts of one conversion; ``history`` grows as counts do."""
+
+    search: Search
+    history: QemHistory
+    start: int
+    cap: int
+    report: ProgressFn
+    progress: ProgressFn | None
+    tries: list[tuple[int, float]]
+
+    def aimed(self, tolerance: float | None) -> Search:
+        """The search's settings with the RMS aimed at ``tolerance``."""
+        return dataclasses.replace(self.search, tolerance=tolerance)
+
+    def attempt(self, search: Search, n: int) -> Candidate:
+        if n > self.history.max_faces:
+            v, f = search.v, search.f
+            self.history = simplify(
+                v, f, self.start, intermediate_faces=6 * n, progress=self.progress
+            )
+        self.report(f"faces {n}", 0.0)
+        candidate = search.candidate(self.history, n, self.progress)
+        self.tries.append((n, candidate.distance.rel_rms))
+        return candidate
+
+    def run(self, tolerance: float | None, hausdorff: float | None) -> tuple[Candidate, str]:
+        """The smallest lattice found within the bounds (the search's measurement); returns
+        (it, "") or (the closest one, what stopped the search short of the bounds)."""
+        search = self.aimed(tolerance)
+        best, stop = self._rms(search) if tolerance is not None else (None, "")
+        if best is None:
+            best = self.attempt(search, self.start)
+        refined = refine(best, self.history, search)
+        if (
+            refined.distance.rel_hausdorff < best.distance.rel_hausdorff
+            and refined.distance.rel_rms
+            <= (tolerance if tolerance is not None else 1.05 * best.distance.rel_rms)
+        ):
+            best = refined
+        if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
+            self.report("sharpen", 0.0)
+            best = sharpen_worst(best, search, hausdorff)
+            self.report("sharpen", 1.0)
+        if hausdorff is not None and best.distance.rel_hausdorff > hausdorff and not stop:
+            best, met = tighten_hausdorff(
+                best, self.history, search, hausdorff, self.cap, self.report, self.tries
+            )
+            if not met:
+                stop = (
+                    f"Hausdorff distance {best.distance.rel_hausdorff:.4g} > {hausdorff:g} "
+                    f"with sharpened vertices and up to {self.cap} faces"
+                )
+        return best, stop
+
+    def _rms(self, search: Search) -> tuple[Candidate, str]:
+        """Face counts from ``start`` up: the first within the tolerance, or the closest one
+        at the cap (with why it stopped)."""
+        tolerance = search.tolerance
+        assert tolerance is not None
+        best: Candidate | None = None
+        closest: Candidate | None = None
+        failed, n, bisected = 0, self.start, False
+        for _ in range(MAX_TRIES):
+            candidate = self.attempt(search, n)
+            if candidate.distance.rel_rms <= tolerance:
+                if best is None or len(candidate.data) < len(best.data):
+                    best = candidate
+                # One bisection toward the last failing count when the jump was large.
+                if failed and not bisected and n > 1.3 * failed:
+                    n, bisected = int(math.sqrt(failed * n)), True
+                    continue
+                return best, ""
+            if closest is None or candidate.distance.rel_rms < closest.distance.rel_rms:
+                closest = candidate
+            failed = max(failed, n)
+            if best is not None:
+                return best, ""
+            if n >= self.cap:
+                return closest, f"RMS {closest.distance.rel_rms:.4g} > {tolerance:g}"
+            ratio = candidate.distance.rel_rms / tolerance
+            n = min(self.cap, int(n * min(max(1.1 * ratio**1.1, 1.25), 3.0)))
+        assert closest is not None
+        return best or closest, "" if best else (
+            f"RMS {closest.distance.rel_rms:.4g} > {tolerance:g} after {MAX_TRIES} face counts"
+        )
+
+
+def _finish(
+    best: Candidate,
+    search: Search,
+    aimed: Search,
+    hausdorff: float | None,
+    n_samples: int,
+    report: ProgressFn,
+) -> tuple[SurfaceDistance, Candidate]:
+    """The coarsest grid within the bounds (with a tolerance), then the report's measurement:
+    (its distance, the candidate it measured)."""
+    report("grid", 0.0)
+    coarser = best if aimed.tolerance is None else coarsest_grid(best, aimed, hausdorff)
+    report("grid", 1.0)
+    report("measure", 0.0)
+    dense, seed = search.dense, search.seed
+    final = measure_distance(best.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
+    if coarser is not best:
+        # The report's measurement has the last word: keep the coarser grid only within bounds.
+        on_coarser = measure_distance(coarser.mesh, dense, REPORT_TESSELLATION, n_samples, seed)
+        cap = None if hausdorff is None else max(hausdorff, final.rel_hausdorff)
+        if within_bounds(on_coarser, aimed.tolerance, cap):
+            best, final = coarser, on_coarser
+    report("measure", 1.0)
+    return final, best
 
 
 def coarsest_grid(best: Candidate, search: Search, hausdorff: float | None) -> Candidate:

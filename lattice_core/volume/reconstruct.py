@@ -300,4 +300,5 @@ def convert_surface(
         max_faces,
         progress=progress,
         metadata=lat_metadata(volume, surface),
+        units="mm",  # volume positions are millimetres (lattice_core/volume/data.py)
     )

@@ -6,11 +6,11 @@ import argparse
 from pathlib import Path
 
 from lattice_core.io import MeshFileError
+from lattice_core.units import UNIT_TO_METRES
 from lattice_core.x3d.common import (
     DEFAULT_TESSELLATION,
     LATTICE_EXTENSIONS,
     SURFACE_EXTENSIONS,
-    UNIT_TO_METRES,
 )
 from lattice_core.x3d.lattice import export_lattice, import_lattice
 from lattice_core.x3d.surface import export_surface

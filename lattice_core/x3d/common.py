@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from lattice_core.units import UNIT_NAMES, UNIT_TO_METRES, unknown_units
+
 LATTICE_EXTENSIONS = (".wrl", ".x3d", ".x3dv")
 SURFACE_EXTENSIONS = (".glb", ".x3d")
 PROTO_NAME = "LatticeRounding"
@@ -28,15 +30,6 @@ PROTO_FIELDS: dict[str, tuple[str, Any]] = {
     "tessellation": ("SFInt32", DEFAULT_TESSELLATION),
     "units": ("SFString", "mm"),
 }
-UNIT_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "um": 1e-6, "in": 0.0254}
-#: The names X3D UNIT statements give those units (the conversion factor is what counts).
-UNIT_NAMES = {
-    "m": "metre",
-    "cm": "centimetre",
-    "mm": "millimetre",
-    "um": "micrometre",
-    "in": "inch",
-}
 #: Vertical field of view of the framing Viewpoint (X3D's default, 45 degrees).
 FIELD_OF_VIEW = math.pi / 4
 
@@ -45,10 +38,9 @@ def check_units(path: Path, units: str) -> None:
     """Raise MeshFileError unless ``units`` is one of :data:`UNIT_TO_METRES`."""
     from lattice_core.io import MeshFileError
 
-    if units not in UNIT_TO_METRES:
-        raise MeshFileError(
-            path, f"units={units!r} unknown; expected one of {sorted(UNIT_TO_METRES)}"
-        )
+    problem = unknown_units(units)
+    if problem:
+        raise MeshFileError(path, problem)
 
 
 @dataclass(frozen=True)

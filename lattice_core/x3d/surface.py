@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from lattice_core.io import MeshFileError, TriangleMeshLike
+from lattice_core.units import UNIT_TO_METRES
 from lattice_core.x3d.common import (
     COLOR,
     SURFACE_EXTENSIONS,
-    UNIT_TO_METRES,
     Framing,
     check_units,
     numbers,
