@@ -78,10 +78,12 @@ def test_a_hausdorff_bound_spends_faces_at_the_tip(sphere_with_a_tip):
     assert bounded.reached and bounded.hausdorff_bound == bound
     assert bounded.rel_hausdorff <= bound and bounded.rel_rms <= 3e-3
     assert bounded.lattice_faces > rms_only.lattice_faces
-    # The growth steps overshoot by up to 1.15x: after the count that met the bound, one
-    # halfway back to the last count that did not.
-    steps = [rms_only.tries[-1][0]] + [n for n, _ in bounded.tries[len(rms_only.tries) :]]
-    assert steps[-2] > steps[-1] > steps[-3]
+    # The growth steps overshoot: after the (largest) count that met the bound, counts
+    # halfway back toward the last count that did not.
+    steps = [n for n, *_ in bounded.tries]
+    top = steps.index(max(steps))
+    assert top < len(steps) - 1
+    assert all(steps[top - 1] < n < steps[top] for n in steps[top + 1 :])
     with pytest.raises(LatticeMeshError, match="hausdorff must be in"):
         convert(*sphere_with_a_tip, tolerance=3e-3, hausdorff=1.5)
 
@@ -123,7 +125,7 @@ def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, 
     assert sharpened.mesh.n_faces == plain.mesh.n_faces
     # The weights travel in the file.
     assert np.array_equal(codec.decode(sharpened.data).vertex_weights, weights)
-    assert [n for n, _ in fixed.report.tries] == [sharpened.report.tries[0][0]]
+    assert [n for n, *_ in fixed.report.tries] == [sharpened.report.tries[0][0]]
     assert fixed.report.sharpened == (fixed.mesh.vertex_weights < 1).sum() > 0
 
 
@@ -139,7 +141,7 @@ def test_bumpy_genus_two_reaches_the_tolerance():
     result = convert_with_report(v, f, tolerance=2e-3, n_samples=20_000)
     assert result.report.reached and result.report.rel_rms <= 2e-3
     assert result.mesh.topology.genus() == 2
-    assert result.report.tries[-1][1] <= 2e-3 or any(r <= 2e-3 for _, r in result.report.tries)
+    assert result.report.tries[-1][1] <= 2e-3 or any(r <= 2e-3 for _, r, _ in result.report.tries)
 
 
 def test_sharp_box_edges_become_creases():
@@ -283,7 +285,7 @@ def test_a_budget_out_of_reach_says_so_and_why(small_sphere):
     rep = result.report
     assert not rep.reached and rep.rel_rms > 1e-6
     assert rep.reason.startswith("RMS ") and "cap of 320 lattice triangles" in rep.reason
-    assert max(n for n, _ in rep.tries) == 320  # it went all the way to the cap
+    assert max(n for n, *_ in rep.tries) == 320  # it went all the way to the cap
     capped = convert_with_report(*small_sphere, tolerance=1e-6, max_faces=60, n_samples=10_000)
     assert "cap of 60 lattice triangles (max_faces)" in capped.report.reason
     # A Hausdorff bound out of reach grows the count to the cap too, and says so.
@@ -292,7 +294,7 @@ def test_a_budget_out_of_reach_says_so_and_why(small_sphere):
     ).report
     assert not bounded.reached and bounded.rel_rms <= 5e-3
     assert bounded.reason.startswith("Hausdorff distance ") and "(max_faces)" in bounded.reason
-    assert max(n for n, _ in bounded.tries) == 100
+    assert max(n for n, *_ in bounded.tries) == 100
     reached = convert_with_report(*small_sphere, tolerance=5e-3, n_samples=10_000).report
     assert reached.reached and reached.reason == ""
 

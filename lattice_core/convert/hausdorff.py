@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from lattice_core.convert.candidate import (
-    REPORT_TESSELLATION,
+    SEARCH_SAMPLES,
     Candidate,
     Search,
     measure_distance,
@@ -40,6 +40,7 @@ IMPORTANCE_POWER = 4.0
 HAUSDORFF_GROWTH = 1.15
 HAUSDORFF_MAX_GROWTH = 2.0
 HAUSDORFF_STEPS = 12
+HAUSDORFF_BISECTIONS = 2  # back from the first count within the bound
 # With a Hausdorff bound, before (and with) more faces: the vertex nearest the worst point is
 # sharpened one step down SHARPEN_LADDER (its vertex weight; the surface then passes closer to
 # it) and the lattice refitted, kept when the Hausdorff distance falls. On the vertebra's 0.1 %
@@ -47,10 +48,12 @@ HAUSDORFF_STEPS = 12
 # for 20 bytes; more faces needed 1.9x the vertices for 0.43 %. Weight 0 (a corner) was worse.
 SHARPEN_LADDER = {1.0: 0.5, 0.5: 0.25}
 SHARPEN_TRIALS = 12
+SHARPEN_GROWTH_TRIALS = 4  # per lattice of the Hausdorff growth (bisections and the last get all)
+# Sharpening gains 10-35 % (see above): a lattice further than this from the bound grows first.
+SHARPEN_REACH = 1.3
 SHARPEN_REJECTS = 3  # consecutive rejected trials end the search
 SHARPEN_ITERATIONS = 4
 SHARPEN_CANDIDATES = 400  # worst points whose nearest vertices may be tried
-SHARPEN_SAMPLES = 60_000
 
 
 def refine(best: Candidate, history: QemHistory, search: Search) -> Candidate:
@@ -79,16 +82,17 @@ def tighten_hausdorff(
     hausdorff: float,
     cap: int,
     report: ProgressFn,
-    tries: list[tuple[int, float]],
+    tries: list[tuple[int, float, float]],
 ) -> tuple[Candidate, bool]:
     """More faces, spent where the worst errors are, until the Hausdorff bound is met.
 
     Each step grows the face count (see HAUSDORFF_GROWTH) and re-runs the collapses with
     quadrics scaled by the largest importance any lattice tried so far gave each dense vertex
-    (a fresh map alone lets a fixed region fall back). The first count within the bound (and
-    the RMS tolerance) may overshoot, so one count halfway back (geometrically) is tried too and
-    kept if it is within the bounds and smaller. Every new lattice is sharpened
-    (:func:`sharpen_worst`) before it is judged.
+    (a fresh map alone lets a fixed region fall back); each new lattice gets
+    SHARPEN_GROWTH_TRIALS sharpening trials (:func:`sharpen_worst`) before it is judged. The
+    first count within the bound (and the RMS tolerance) may overshoot, so up to
+    HAUSDORFF_BISECTIONS counts halfway back (geometrically) are tried with full sharpening, and
+    kept when within the bounds in fewer bytes.
 
     Returns:
         (the first candidate within the bounds, True), or, when ``cap`` faces or
@@ -98,15 +102,16 @@ def tighten_hausdorff(
     v, f, tolerance = search.v, search.f, search.tolerance
     importance = np.ones(len(v))
 
-    def collapsed_to(n: int) -> Candidate:
+    def collapsed_to(n: int, trials: int | None = SHARPEN_GROWTH_TRIALS) -> Candidate:
         nonlocal history
         if n > history.max_faces:
             history = simplify(v, f, n, intermediate_faces=6 * n)
         again = simplify(
             history.vertices, history.faces, n, quadric_mesh=(v, f), importance=importance
         )
-        candidate = sharpen_worst(search.candidate(again, n), search, hausdorff)
-        tries.append((n, candidate.distance.rel_rms))
+        candidate = search.candidate(again, n)
+        candidate = sharpen_worst(candidate, search, hausdorff, trials)
+        tries.append((n, candidate.distance.rel_rms, candidate.distance.rel_hausdorff))
         return candidate
 
     def within(candidate: Candidate) -> bool:
@@ -126,57 +131,68 @@ def tighten_hausdorff(
         if candidate.distance.rel_hausdorff < closest.distance.rel_hausdorff:
             closest = candidate
         if within(candidate):
-            middle = int(math.sqrt(failed * n))
-            if failed < middle < n and n > 1.1 * failed:
-                trial = collapsed_to(middle)
+            # Bisect back toward the last count that missed, with full sharpening (which
+            # growth steps only had a few trials of), while the bracket is wide.
+            low = failed
+            for _ in range(HAUSDORFF_BISECTIONS):
+                middle = int(math.sqrt(low * candidate.tri_faces))
+                if not low < middle < candidate.tri_faces or candidate.tri_faces < 1.1 * low:
+                    break
+                trial = collapsed_to(middle, None)
                 if within(trial) and len(trial.data) < len(candidate.data):
                     candidate = trial
+                else:
+                    low = middle
             report("hausdorff", 1.0)
             return candidate, True
         failed = n
+    # The closest lattice had a few sharpening trials as a growth step: give it the rest.
+    closest = sharpen_worst(closest, search, hausdorff)
     report("hausdorff", 1.0)
-    return closest, False
+    return closest, within(closest)
 
 
-def sharpen_worst(best: Candidate, search: Search, hausdorff: float) -> Candidate:
+def sharpen_worst(
+    best: Candidate, search: Search, hausdorff: float, trials: int | None = None
+) -> Candidate:
     """Sharpen the vertices nearest the worst points while that lowers the Hausdorff distance.
 
     Smooth surfaces round off process tips and ridge corners, and a least-squares fit cannot
     pull them out without bulging the neighbourhood. A lower vertex weight shrinks that
     vertex's V-face, so the surface passes closer to the vertex and the fit can reach the tip
     locally. Each trial steps one vertex down SHARPEN_LADDER (the nearest to the worst point
-    whose weight was not tried yet), refits and re-encodes; it is kept when the Hausdorff
-    distance falls and the RMS stays within the tolerance (without one, within 1.1x
-    the start's). Stops within the bound, after SHARPEN_TRIALS trials or after SHARPEN_REJECTS
-    rejections in a row. A weight costs about two bytes in the ``.lat`` file.
+    whose weight was not tried yet) and refits; it is kept when the Hausdorff distance falls
+    and the RMS stays within the tolerance (without one, within 1.1x the start's). Stops within
+    the bound, after ``trials`` trials (default SHARPEN_TRIALS) or after SHARPEN_REJECTS
+    rejections in a row. The kept
+    lattice is encoded once, at the end. A weight costs about two bytes in the ``.lat`` file.
 
-    Trials are measured as the report measures (n = 8, SHARPEN_SAMPLES samples per side) but on
-    samples of another seed; the returned candidate carries that measurement.
+    Trials are measured as the search measures (n = 4, SEARCH_SAMPLES samples per side) but on
+    samples of another seed (they are kept on the lowest measurement, so they would fit the
+    samples they are judged on); the returned candidate carries that measurement.
     """
     dense = search.dense
 
     def judge(mesh: LatticeMesh) -> SurfaceDistance:
-        # Trials are kept on the lowest measurement, so they would fit the samples they are
-        # judged on: judge them at the report's tessellation on samples of their own seed.
-        return measure_distance(mesh, dense, REPORT_TESSELLATION, SHARPEN_SAMPLES, search.seed + 1)
+        return measure_distance(mesh, dense, FIT_TESSELLATION + 1, SEARCH_SAMPLES, search.seed + 1)
 
-    current = dataclasses.replace(best, distance=judge(best.mesh))
+    fitted, distance = best.fitted, judge(best.mesh)
+    start = distance
     tried, rejects = set(), 0
     # Without a tolerance (a fixed face count) the RMS may grow by at most 10 %.
-    rms_cap = search.tolerance or 1.1 * current.distance.rel_rms
-    for _ in range(SHARPEN_TRIALS):
-        if current.distance.rel_hausdorff <= hausdorff or rejects >= SHARPEN_REJECTS:
+    rms_cap = search.tolerance or 1.1 * distance.rel_rms
+    for _ in range(SHARPEN_TRIALS if trials is None else trials):
+        if distance.rel_hausdorff <= hausdorff or rejects >= SHARPEN_REJECTS:
             break
-        mesh = current.mesh
-        tess = round_mesh(mesh).tessellate(FIT_TESSELLATION + 1)
+        tess = round_mesh(fitted).tessellate(FIT_TESSELLATION + 1)
         points = np.vstack([dense.vertices, tess.vertices])
         errors = np.r_[
             ClosestPointQuery(tess.vertices, tess.faces)(dense.vertices)[2],
             dense.query(tess.vertices)[2],
         ]
         worst = points[np.argsort(-errors)[:SHARPEN_CANDIDATES]]
-        nearest = cKDTree(mesh.vertices).query(worst)[1]
-        weights = np.array(current.fitted.vertex_weights)
+        nearest = cKDTree(fitted.vertices).query(worst)[1]
+        weights = np.array(fitted.vertex_weights)
         vertex = next(
             (
                 int(k)
@@ -189,19 +205,16 @@ def sharpen_worst(best: Candidate, search: Search, hausdorff: float) -> Candidat
             break
         tried.add((vertex, float(weights[vertex])))
         weights[vertex] = SHARPEN_LADDER[float(weights[vertex])]
-        fitted, _ = fit_to_dense(
-            current.fitted.with_weights(vertex_weights=weights),
-            dense,
-            iterations=SHARPEN_ITERATIONS,
+        trial, _ = fit_to_dense(
+            fitted.with_weights(vertex_weights=weights), dense, iterations=SHARPEN_ITERATIONS
         )
-        trial = search.encoded(current.tri_faces, fitted, judge)
-        if (
-            trial.distance.rel_hausdorff < current.distance.rel_hausdorff
-            and trial.distance.rel_rms <= rms_cap
-        ):
+        measured = judge(trial)
+        if measured.rel_hausdorff < distance.rel_hausdorff and measured.rel_rms <= rms_cap:
             # Sharpening one vertex changes which of its neighbours pays off: retry them all.
-            current, rejects = trial, 0
+            fitted, distance, rejects = trial, measured, 0
             tried.clear()
         else:
             rejects += 1
-    return current
+    if distance is start:
+        return dataclasses.replace(best, distance=start)
+    return search.encoded(best.tri_faces, fitted, judge)

@@ -27,7 +27,12 @@ from lattice_core.convert.candidate import (
     measure_distance,
     within_bounds,
 )
-from lattice_core.convert.hausdorff import refine, sharpen_worst, tighten_hausdorff
+from lattice_core.convert.hausdorff import (
+    SHARPEN_REACH,
+    refine,
+    sharpen_worst,
+    tighten_hausdorff,
+)
 from lattice_core.dense import check_dense
 from lattice_core.distance import SurfaceDistance
 from lattice_core.features import sharp_edges
@@ -61,11 +66,12 @@ class ConversionReport:
 
     ``rms``/``hausdorff``/``mean``/``diagonal`` are in ``units`` (the input's, which the
     ``.lat`` header records), ``rel_*`` relative to the input's bounding-box diagonal.
-    ``tries`` lists (triangle faces before quad merging, relative RMS) of the face counts the
-    search fitted. ``creases`` counts edges of weight 0, ``sharpened`` vertices of weight below
-    1. ``bytes`` is the encoded ``.lat`` size. ``reached`` is true when the RMS tolerance and
-    the Hausdorff bound (if any) were both met, as this report measures them; otherwise
-    ``reason`` says what stopped the search (and the mesh is the closest it found).
+    ``tries`` lists (triangle faces before quad merging, relative RMS, relative Hausdorff
+    distance, as the search measured them) of the face counts the search fitted. ``creases``
+    counts edges of weight 0, ``sharpened`` vertices of weight below 1. ``bytes`` is the
+    encoded ``.lat`` size. ``reached`` is true when the RMS tolerance and the Hausdorff bound
+    (if any) were both met, as this report measures them; otherwise ``reason`` says what
+    stopped the search (and the mesh is the closest it found).
     """
 
     lattice_vertices: int
@@ -84,7 +90,7 @@ class ConversionReport:
     seconds: float
     tolerance: float | None
     reached: bool
-    tries: tuple[tuple[int, float], ...]
+    tries: tuple[tuple[int, float, float], ...]
     clean: CleanReport = field(repr=False)
     hausdorff_bound: float | None = None
     units: str = DEFAULT_UNITS
@@ -241,7 +247,7 @@ def convert_with_report(
     )
     header = {"metadata": metadata, "units": units}
     search = Search(v, f, dense, sharp, quads, iterations, tolerance, header, seed)
-    tries: list[tuple[int, float]] = []
+    tries: list[tuple[int, float, float]] = []
     faces = _FaceSearch(search, history, start, cap, report, progress, tries)
     aim_rms, aim_hausdorff = tolerance, hausdorff
     for _ in range(1 + REPORT_RETRIES):
@@ -302,7 +308,7 @@ class _FaceSearch:
     cap: int
     report: ProgressFn
     progress: ProgressFn | None
-    tries: list[tuple[int, float]]
+    tries: list[tuple[int, float, float]]
 
     def aimed(self, tolerance: float | None) -> Search:
         """The search's settings with the RMS aimed at ``tolerance``."""
@@ -316,14 +322,14 @@ class _FaceSearch:
             )
         self.report(f"faces {n}", 0.0)
         candidate = search.candidate(self.history, n, self.progress)
-        self.tries.append((n, candidate.distance.rel_rms))
+        self.tries.append((n, candidate.distance.rel_rms, candidate.distance.rel_hausdorff))
         return candidate
 
     def run(self, tolerance: float | None, hausdorff: float | None) -> tuple[Candidate, str]:
         """The smallest lattice found within the bounds (the search's measurement); returns
         (it, "") or (the closest one, what stopped the search short of the bounds)."""
         search = self.aimed(tolerance)
-        best, stop = self._rms(search) if tolerance is not None else (None, "")
+        best, stop = self._rms(search, hausdorff) if tolerance is not None else (None, "")
         if best is None:
             best = self.attempt(search, self.start)
         refined = refine(best, self.history, search)
@@ -333,7 +339,9 @@ class _FaceSearch:
             <= (tolerance if tolerance is not None else 1.05 * best.distance.rel_rms)
         ):
             best = refined
-        if hausdorff is not None and best.distance.rel_hausdorff > hausdorff:
+        if hausdorff is not None and hausdorff < best.distance.rel_hausdorff <= (
+            SHARPEN_REACH * hausdorff
+        ):
             self.report("sharpen", 0.0)
             best = sharpen_worst(best, search, hausdorff)
             self.report("sharpen", 1.0)
@@ -348,7 +356,7 @@ class _FaceSearch:
                 )
         return best, stop
 
-    def _rms(self, search: Search) -> tuple[Candidate, str]:
+    def _rms(self, search: Search, hausdorff: float | None) -> tuple[Candidate, str]:
         """Face counts from ``start`` up: the first within the tolerance, or the closest one
         at the cap (with why it stopped)."""
         tolerance = search.tolerance
@@ -361,8 +369,10 @@ class _FaceSearch:
             if candidate.distance.rel_rms <= tolerance:
                 if best is None or len(candidate.data) < len(best.data):
                     best = candidate
-                # One bisection toward the last failing count when the jump was large.
-                if failed and not bisected and n > 1.3 * failed:
+                # One bisection toward the last failing count when the jump was large (but not
+                # when the Hausdorff bound is missed already: fewer faces would miss it more).
+                misses = hausdorff is not None and candidate.distance.rel_hausdorff > hausdorff
+                if failed and not bisected and n > 1.3 * failed and not misses:
                     n, bisected = int(math.sqrt(failed * n)), True
                     continue
                 return best, ""
