@@ -14,9 +14,12 @@ distances, relative to the input's bounding-box diagonal):
 Prints a table of the fewest bytes each reaches at RMS budgets of 0.1 %, 0.05 % and 0.02 % of the
 diagonal, the Lattice entry additionally required to have a Hausdorff distance no worse than the
 best Draco-based entry's, and the ratio; writes a PNG of bytes against RMS and a JSON of all points.
-Also times the conversion of a ~100,000-face mesh (a real mesh subdivided twice).
+Also times the conversion of a ~100,000-face mesh (a real mesh subdivided twice) with a
+tolerance, with a tolerance and a Hausdorff bound, and at a fixed face count (wall and CPU
+seconds), and the clinical row: the smooth mandible within 0.25 mm everywhere in <= 2 KB.
 
     .venv/bin/python bench/compression.py [--data DIR] [--out DIR] [--meshes a.obj b.stl]
+        [--no-speed] [--no-clinical] [--only-rows]
 """
 
 from __future__ import annotations
@@ -50,7 +53,13 @@ ANATOMICAL = (
     "skull_low_resolution.obj",
     "calcaneus_left_vhf.stl",
     "patella_left_vhf.stl",
+    "maxilla_artisynth.obj",
 )
+# The clinical row: the smooth mandible (about 166 mm across) within half a typical cone-beam
+# CT voxel everywhere, in at most 2 KB.
+CLINICAL_MESH = "mandible_artisynth_jaw_smooth.obj"
+CLINICAL_HAUSDORFF_MM = 0.25
+CLINICAL_BYTES = 2048
 
 
 def _default_data() -> Path:
@@ -264,17 +273,38 @@ def speed_row(data: Path) -> str:
     c = clean_mesh(raw_v, raw_f)
     v, f = trimesh.remesh.subdivide(*trimesh.remesh.subdivide(c.vertices, c.faces))
     rows = []
-    for kwargs in ({"tolerance": 0.001}, {"max_faces": 1000}):
-        t = time.perf_counter()
+    settings = ({"tolerance": 0.001}, {"tolerance": 0.001, "hausdorff": 0.004}, {"max_faces": 1000})
+    for kwargs in settings:
+        t, cpu = time.perf_counter(), time.process_time()
         r = convert_with_report(v, f, **kwargs).report
         rows.append(
             f"| patella subdivided x16 | {len(f)} | {kwargs} | {r.lattice_faces} | {r.bytes} "
-            f"| {r.rel_rms * 100:.4f} | {r.rel_hausdorff * 100:.4f} "
-            f"| {time.perf_counter() - t:.1f} |"
+            f"| {r.rel_rms * 100:.4f} | {r.rel_hausdorff * 100:.4f} | {r.reached} "
+            f"| {time.perf_counter() - t:.1f} | {time.process_time() - cpu:.1f} |"
         )
-    head = "| mesh | dense faces | setting | lattice F | bytes | RMS % | H % | seconds |\n"
-    head += "|---|---|---|---|---|---|---|---|"
+    head = "| mesh | dense faces | setting | lattice F | bytes | RMS % | H % | reached | seconds "
+    head += "| CPU s |\n|---|---|---|---|---|---|---|---|---|---|"
     return head + "\n" + "\n".join(rows)
+
+
+def clinical_row(data: Path) -> str:
+    """The smooth mandible at Hausdorff <= 0.25 mm (and 0.1 % RMS): bytes against 2 KB."""
+    raw_v, raw_f = read_dense(data / "meshes" / CLINICAL_MESH)
+    c = clean_mesh(raw_v, raw_f)
+    v, f = np.asarray(c.vertices), np.asarray(c.faces)
+    diagonal = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    bound = CLINICAL_HAUSDORFF_MM / diagonal
+    t, cpu = time.perf_counter(), time.process_time()
+    r = convert_with_report(v, f, tolerance=0.001, hausdorff=bound, units="mm").report
+    head = "| mesh | diagonal mm | asked | bytes (target) | RMS mm | H mm | reached | reason "
+    head += "| seconds | CPU s |\n|---|---|---|---|---|---|---|---|---|---|"
+    row = (
+        f"| {CLINICAL_MESH} | {diagonal:.1f} | RMS 0.1 %, H {CLINICAL_HAUSDORFF_MM} mm "
+        f"({bound * 100:.3f} %) | {r.bytes} (<= {CLINICAL_BYTES}) | {r.rms:.3f} "
+        f"| {r.hausdorff:.3f} | {r.reached and r.bytes <= CLINICAL_BYTES} | {r.reason} "
+        f"| {time.perf_counter() - t:.1f} | {time.process_time() - cpu:.1f} |"
+    )
+    return head + "\n" + row
 
 
 def main() -> int:
@@ -285,6 +315,8 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=60_000, help="samples per side")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-speed", action="store_true", help="skip the 100k-face timing row")
+    parser.add_argument("--no-clinical", action="store_true", help="skip the clinical row")
+    parser.add_argument("--only-rows", action="store_true", help="only the speed and clinical rows")
     args = parser.parse_args()
     folder = args.data / "meshes"
     if not folder.is_dir():
@@ -295,6 +327,8 @@ def main() -> int:
     )
     if args.meshes:
         paths = [p for p in paths if p.name in args.meshes]
+    if args.only_rows:
+        paths = []
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
@@ -304,7 +338,8 @@ def main() -> int:
         if "error" in res:
             print(f"{res['mesh']}: failed: {res['error']}\n{res['traceback']}", file=sys.stderr)
     results = [r for r in results if "error" not in r]
-    plot(results, args.out / "compression.png")
+    if results:
+        plot(results, args.out / "compression.png")
     print("## Fewest bytes at RMS budgets (Lattice also needs Hausdorff <= the Draco entry's)\n")
     print(table(results))
     print("\n## Lattice points\n")
@@ -312,6 +347,9 @@ def main() -> int:
     if not args.no_speed:
         print("\n## Conversion speed (about 100,000 faces)\n")
         print(speed_row(args.data))
+    if not args.no_clinical:
+        print("\n## Clinical row\n")
+        print(clinical_row(args.data))
     print(f"\n{time.perf_counter() - t0:.0f} s; plot {args.out / 'compression.png'}")
     return 0
 
