@@ -273,7 +273,12 @@ def speed_row(data: Path) -> str:
     c = clean_mesh(raw_v, raw_f)
     v, f = trimesh.remesh.subdivide(*trimesh.remesh.subdivide(c.vertices, c.faces))
     rows = []
-    settings = ({"tolerance": 0.001}, {"tolerance": 0.001, "hausdorff": 0.004}, {"max_faces": 1000})
+    # The Hausdorff bound binds: the tolerance alone gives 0.39 % there.
+    settings = (
+        {"tolerance": 0.001},
+        {"tolerance": 0.001, "hausdorff": 0.0025},
+        {"max_faces": 1000},
+    )
     for kwargs in settings:
         t, cpu = time.perf_counter(), time.process_time()
         r = convert_with_report(v, f, **kwargs).report

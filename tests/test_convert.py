@@ -285,6 +285,7 @@ def test_a_budget_out_of_reach_says_so_and_why(small_sphere):
     rep = result.report
     assert not rep.reached and rep.rel_rms > 1e-6
     assert rep.reason.startswith("RMS ") and "cap of 320 lattice triangles" in rep.reason
+    assert "(all of the input's 320 faces)" in rep.reason
     assert max(n for n, *_ in rep.tries) == 320  # it went all the way to the cap
     capped = convert_with_report(*small_sphere, tolerance=1e-6, max_faces=60, n_samples=10_000)
     assert "cap of 60 lattice triangles (max_faces)" in capped.report.reason

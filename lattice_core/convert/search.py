@@ -235,13 +235,15 @@ def convert_with_report(
         cap_reason = f"the face count is fixed at {cap} (max_faces without a tolerance)"
     else:
         start = int(np.clip(RMS_TIMES_FACES / tolerance / 2, MIN_FACES, cap))
-        cap_reason = f"the search's cap of {cap} lattice triangles (" + (
-            "max_faces)"
-            if max_faces is not None and cap == max_faces
-            else f"half the input's {len(f)} faces)"
-            if cap == room
-            else f"at most {SEARCH_CAP})"
-        )
+        if max_faces is not None and cap == max_faces:
+            why = "max_faces"
+        elif cap == SEARCH_CAP:
+            why = f"at most {SEARCH_CAP}"
+        elif len(f) <= SMALL_INPUT:
+            why = f"all of the input's {len(f)} faces"
+        else:
+            why = f"half the input's {len(f)} faces, at least {SMALL_INPUT}"
+        cap_reason = f"the search's cap of {cap} lattice triangles ({why})"
     history = simplify(
         v, f, min(start, len(f)), intermediate_faces=max(6 * start, 2000), progress=progress
     )
