@@ -1,7 +1,6 @@
 """Dense mesh -> Lattice conversion on generated shapes: tolerance reached, topology kept,
 report consistent with the .lat bytes, clear errors for bad input, the CLI."""
 
-import importlib
 import json
 
 import numpy as np
@@ -10,12 +9,10 @@ import trimesh
 
 from lattice_cli import main
 from lattice_core import LatticeMesh, LatticeMeshError, codec
-from lattice_core.convert import convert, convert_with_report, read_dense
+from lattice_core.convert import convert, convert_with_report, hausdorff, search
+from lattice_core.convert.candidate import encode_fewest_bits
 from lattice_core.features import merge_quads, sharp_edges
 from tests.test_simplify import genus_two
-
-# lattice_core.convert is also the name of the function the package exports
-convert_module = importlib.import_module("lattice_core.convert")
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +49,7 @@ def test_sphere_reaches_the_tolerance_and_the_report_matches_the_file(sphere):
 @pytest.mark.slow
 def test_the_grid_coarsens_while_the_measured_rms_holds(sphere, monkeypatch):
     coarsened = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
-    monkeypatch.setattr(convert_module, "GRID_STEPS", 0)  # the proxy's grid alone
+    monkeypatch.setattr(search, "GRID_STEPS", 0)  # the proxy's grid alone
     proxy = convert_with_report(*sphere, tolerance=1e-3, n_samples=20_000)
     assert coarsened.report.reached and coarsened.report.rel_rms <= 1e-3
     assert coarsened.mesh.n_faces == proxy.mesh.n_faces
@@ -83,10 +80,12 @@ def test_a_hausdorff_bound_spends_faces_at_the_tip(sphere_with_a_tip):
     assert bounded.reached and bounded.hausdorff_bound == bound
     assert bounded.rel_hausdorff <= bound and bounded.rel_rms <= 3e-3
     assert bounded.lattice_faces > rms_only.lattice_faces
-    # The growth steps overshoot by up to 1.15x: after the count that met the bound, one
-    # halfway back to the last count that did not.
-    steps = [rms_only.tries[-1][0]] + [n for n, _ in bounded.tries[len(rms_only.tries) :]]
-    assert steps[-2] > steps[-1] > steps[-3]
+    # The growth steps overshoot: after the (largest) count that met the bound, counts
+    # halfway back toward the last count that did not.
+    steps = [n for n, *_ in bounded.tries]
+    top = steps.index(max(steps))
+    assert top < len(steps) - 1
+    assert all(steps[top - 1] < n < steps[top] for n in steps[top + 1 :])
     with pytest.raises(LatticeMeshError, match="hausdorff must be in"):
         convert(*sphere_with_a_tip, tolerance=3e-3, hausdorff=1.5)
 
@@ -107,7 +106,7 @@ def sphere_with_a_spike():
 
 @pytest.mark.slow
 def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, monkeypatch):
-    monkeypatch.setattr(convert_module, "HAUSDORFF_STEPS", 0)  # no faces added: weights only
+    monkeypatch.setattr(hausdorff, "HAUSDORFF_STEPS", 0)  # no faces added: weights only
     first = convert_with_report(*sphere_with_a_spike, tolerance=3e-3, n_samples=10_000)
     bound = 0.5 * first.report.rel_hausdorff
 
@@ -117,7 +116,7 @@ def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, 
     sharpened = bounded(tolerance=3e-3)
     # A fixed face count keeps its count and is sharpened all the same.
     fixed = bounded(max_faces=sharpened.report.tries[0][0])
-    monkeypatch.setattr(convert_module, "SHARPEN_TRIALS", 0)
+    monkeypatch.setattr(hausdorff, "SHARPEN_TRIALS", 0)
     plain = bounded(tolerance=3e-3)
     assert np.all(plain.mesh.vertex_weights == 1)
     weights = sharpened.mesh.vertex_weights
@@ -128,7 +127,7 @@ def test_a_hausdorff_bound_sharpens_the_vertex_at_the_apex(sphere_with_a_spike, 
     assert sharpened.mesh.n_faces == plain.mesh.n_faces
     # The weights travel in the file.
     assert np.array_equal(codec.decode(sharpened.data).vertex_weights, weights)
-    assert [n for n, _ in fixed.report.tries] == [sharpened.report.tries[0][0]]
+    assert [n for n, *_ in fixed.report.tries] == [sharpened.report.tries[0][0]]
     assert fixed.report.sharpened == (fixed.mesh.vertex_weights < 1).sum() > 0
 
 
@@ -146,7 +145,7 @@ def test_bumpy_genus_two_reaches_the_tolerance():
     result = convert_with_report(v, f, tolerance=2e-3, n_samples=20_000)
     assert result.report.reached and result.report.rel_rms <= 2e-3
     assert result.mesh.topology.genus() == 2
-    assert result.report.tries[-1][1] <= 2e-3 or any(r <= 2e-3 for _, r in result.report.tries)
+    assert result.report.tries[-1][1] <= 2e-3 or any(r <= 2e-3 for _, r, _ in result.report.tries)
 
 
 def test_sharp_box_edges_become_creases():
@@ -252,21 +251,93 @@ def test_non_orientable_input_is_an_error():
         convert(v, np.array(faces), max_faces=24)
 
 
-def test_read_dense_formats_and_unreadable_files(tmp_path, torus):
-    mesh = trimesh.Trimesh(*torus, process=False)
-    for ext in ("stl", "obj", "ply", "off"):
-        path = tmp_path / f"t.{ext}"
-        mesh.export(path)
-        _, f = read_dense(path)
-        assert len(f) == len(torus[1])
-    garbage = tmp_path / "bad.ply"
-    garbage.write_bytes(b"ply\nformat nonsense\n\x00\x01")
-    with pytest.raises(LatticeMeshError, match=r"bad\.ply"):
-        read_dense(garbage)
-    with pytest.raises(LatticeMeshError, match="extension"):
-        read_dense(tmp_path / "x.xyz")
-    with pytest.raises(OSError):
-        read_dense(tmp_path / "missing.stl")
+def _sliver_lattice(corners: np.ndarray) -> LatticeMesh:
+    """A unit-size face that fixes the quantisation grid, and a sliver at ``corners``."""
+    big = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]])
+    return LatticeMesh(np.vstack([big, corners]), [[0, 1, 2], [3, 4, 5]])
+
+
+def test_the_encoded_bytes_decode_to_the_mesh_returned_with_them():
+    # On the 24-bit grid the sliver's third corner snaps onto the line through the other two
+    # (the decoder rejects the face), on the 23-bit grid it does not, and on coarser grids the
+    # whole sliver collapses: only 23 bits decode. With a budget no grid meets, the finest
+    # decodable grid is returned, its own bytes with it.
+    step = 1 / (2**24 - 1)
+    sliver = _sliver_lattice(
+        np.array([[0, 0, 0.5], [2, 2, 0.5], [0.93, 1.07, 0.5]]) * [step, step, 1]
+    )
+    data, bits, decoded = encode_fewest_bits(sliver, 0.0, {})
+    assert bits == 23
+    assert np.array_equal(codec.decode(data).vertices, decoded.vertices)
+    assert codec.decode_with_info(data)[1].position_bits == 23
+    # A sliver far below every grid step snaps flat on all of them: a clear error.
+    speck = _sliver_lattice(
+        np.array([[0.5, 0.5, 0.5], [0.5 + 1e-10, 0.5, 0.5], [0.5, 0.5 + 1e-10, 0.5]])
+    )
+    with pytest.raises(LatticeMeshError, match=r"no quantisation grid of 8\.\.24 bits"):
+        encode_fewest_bits(speck, 1.0, {})
+
+
+@pytest.fixture(scope="module")
+def small_sphere():
+    """320 faces: few enough that the search may use all of them, and soon hits its cap."""
+    s = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    return np.asarray(s.vertices), np.asarray(s.faces)
+
+
+def test_a_budget_out_of_reach_says_so_and_why(small_sphere):
+    result = convert_with_report(*small_sphere, tolerance=1e-6, n_samples=10_000)
+    rep = result.report
+    assert not rep.reached and rep.rel_rms > 1e-6
+    assert rep.reason.startswith("RMS ") and "cap of 320 lattice triangles" in rep.reason
+    assert "(all of the input's 320 faces)" in rep.reason
+    assert max(n for n, *_ in rep.tries) == 320  # it went all the way to the cap
+    capped = convert_with_report(*small_sphere, tolerance=1e-6, max_faces=60, n_samples=10_000)
+    assert "cap of 60 lattice triangles (max_faces)" in capped.report.reason
+    # A Hausdorff bound out of reach grows the count to the cap too, and says so.
+    bounded = convert_with_report(
+        *small_sphere, tolerance=5e-3, hausdorff=1e-6, max_faces=100, n_samples=10_000
+    ).report
+    assert not bounded.reached and bounded.rel_rms <= 5e-3
+    assert bounded.reason.startswith("Hausdorff distance ") and "(max_faces)" in bounded.reason
+    assert max(n for n, *_ in bounded.tries) == 100
+    reached = convert_with_report(*small_sphere, tolerance=5e-3, n_samples=10_000).report
+    assert reached.reached and reached.reason == ""
+
+
+def test_cli_writes_nothing_when_a_bound_is_not_reached(tmp_path, small_sphere, capsys):
+    src = tmp_path / "sphere.stl"
+    trimesh.Trimesh(*small_sphere, process=False).export(src)
+    out = tmp_path / "sphere.lat"
+    out.write_bytes(b"an older file")
+    args = ["convert", str(src), "-o", str(out), "--tolerance", "1e-6"]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "not reached: RMS <= 1e-06 (of the diagonal) asked" in err
+    assert "cap of 320 lattice triangles" in err and "Nothing written" in err
+    assert out.read_bytes() == b"an older file"
+    assert main([*args, "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["output"] is None and not report["reached"] and report["reason"]
+    assert main([*args, "--best-effort"]) == 0
+    assert "Written all the same" in capsys.readouterr().err
+    assert codec.decode_with_info(out.read_bytes())[1].units == "mm"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sphere.lat", "sphere.stl"]
+
+
+def test_units_go_into_the_file_and_the_report(tmp_path, small_sphere, capsys):
+    src = tmp_path / "sphere.obj"
+    trimesh.Trimesh(small_sphere[0] / 1000, small_sphere[1], process=False).export(src)
+    out = tmp_path / "sphere.lat"
+    assert main(["convert", str(src), "-o", str(out), "--faces", "80", "--units", "m"]) == 0
+    captured = capsys.readouterr()
+    assert codec.decode_with_info(out.read_bytes())[1].units == "m"
+    assert "units: m\n" in captured.err
+    assert " m), Hausdorff " in captured.out and "diagonal 0.03" in captured.out
+    assert main(["convert", str(src), "-o", str(out), "--faces", "80"]) == 0
+    assert "units: mm (the default; --units says otherwise)" in capsys.readouterr().err
+    with pytest.raises(LatticeMeshError, match="units='furlong' unknown"):
+        convert_with_report(*small_sphere, max_faces=80, units="furlong")
 
 
 @pytest.mark.slow
@@ -281,6 +352,7 @@ def test_cli_convert_writes_the_file_and_reports_json(tmp_path, torus, capsys):
     assert report["lattice_faces"] <= 80
     assert "[convert]" in captured.err
     assert codec.decode(out.read_bytes()).n_vertices == report["lattice_vertices"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["torus.lat", "torus.stl"]  # no temp
     bad = tmp_path / "bad.obj"
     bad.write_text("v 0 0 0\nf 1 2 3\n")
     assert main(["convert", str(bad), "-o", str(out), "--faces", "80"]) == 2
