@@ -6,6 +6,7 @@ space), so slices and models made from one volume line up. The dense surface ste
 conversion to a Lattice mesh (``lattice_core.convert``).
 """
 
+from lattice_core.volume.bounded import MAX_VOLUME_BYTES
 from lattice_core.volume.contours import (
     ContourSlice,
     ContourStack,
@@ -30,6 +31,7 @@ from lattice_core.volume.surface import marching_cubes_surface, taubin_smooth
 from lattice_core.volume.tiling import tile_contour_stack
 
 __all__ = [
+    "MAX_VOLUME_BYTES",
     "ContourSlice",
     "ContourStack",
     "ConversionUnavailable",

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
 
+from lattice_core.volume.bounded import MAX_VOLUME_BYTES
 from lattice_core.volume.data import VolumeError
 
 
@@ -35,6 +37,20 @@ def _pair(text: str) -> tuple[float, float]:
     return values  # type: ignore[return-value]
 
 
+_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+
+
+def byte_size(text: str) -> int:
+    """``"2G"``, ``"512M"``, ``"64KiB"`` or ``"1000000"`` as bytes (K, M, G, T: powers of 1024)."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([kmgt]?)(?:i?b)?\s*", text.lower())
+    if match is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a size such as 2G, 512M or 1000000")
+    value = int(float(match.group(1)) * _UNITS[match.group(2)])
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least one byte")
+    return value
+
+
 def _add_volume_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "volume",
@@ -47,6 +63,13 @@ def _add_volume_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--series", type=int, metavar="N", help="DICOM SeriesNumber to read")
     group.add_argument(
         "--fill-missing", action="store_true", help="interpolate missing DICOM slices"
+    )
+    group.add_argument(
+        "--max-volume-bytes",
+        type=byte_size,
+        default=MAX_VOLUME_BYTES,
+        metavar="SIZE",
+        help="refuse volumes whose voxels would take more (default 2G; K/M/G suffixes)",
     )
 
 
@@ -82,6 +105,7 @@ def _read(args: argparse.Namespace, progress):
         series=args.series,
         fill_missing=args.fill_missing,
         progress=progress,
+        max_bytes=args.max_volume_bytes,
     )
 
 

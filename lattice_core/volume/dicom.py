@@ -19,12 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.volume.bounded import MAX_VOLUME_BYTES, check_claim, check_max_bytes, format_bytes
 from lattice_core.volume.data import Progress, Volume, VolumeError, report
 
 # Relative tolerance on slice spacing: scanners round positions to 0.01 mm or so.
 _SPACING_RTOL = 0.02
 # Geometry attributes that must agree across the slices of one series.
 _ORIENTATION_ATOL = 1e-4
+#: Most slices one series may span (missing slices included): far beyond any scanner's stack, and
+#: it keeps a single stray position (z = 1e12) from turning into billions of slots.
+MAX_SLICES = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,7 @@ def read_dicom(
     series: int | None = None,
     fill_missing: bool = False,
     progress: Progress | None = None,
+    max_bytes: int = MAX_VOLUME_BYTES,
 ) -> Volume:
     """Read one DICOM image series as a volume in world (LPS) millimetres.
 
@@ -58,31 +63,45 @@ def read_dicom(
             whole multiple of the common spacing), interpolate them linearly along the slice axis
             and list their indices in ``metadata["interpolated_slices"]``. Default False raises.
         progress: optional ``progress(stage, fraction)`` callback.
+        max_bytes: largest float32 volume to build, and most bytes of DICOM files to hold at
+            once (default :data:`MAX_VOLUME_BYTES`). Rows x Columns x slices (x the span of the
+            slice positions with ``fill_missing``) is checked before any pixel is decoded, zip
+            members are checked by their declared size before they are inflated.
 
     Raises:
         VolumeError for: no DICOM image found; several series (the message lists their
         SeriesNumbers and file counts); slices disagreeing in size, pixel spacing or orientation;
         two slices at the same position; missing slices (unless ``fill_missing``); irregular spacing
-        that is not a whole multiple; undecodable pixel data.
+        that is not a whole multiple; a stack spanning more than :data:`MAX_SLICES` slices or
+        over ``max_bytes``; undecodable pixel data.
     """
     import pydicom
     from pydicom.errors import InvalidDicomError
 
     source = Path(source)
+    max_bytes = check_max_bytes(max_bytes)
     datasets = []
     skipped = 0
+    held = 0  # bytes of the DICOM files kept for assembly
     with contextlib.ExitStack() as stack:
-        entries = list(_entries(source, stack))
+        entries = list(_entries(source, stack, max_bytes))
         for n, (name, payload) in enumerate(entries):
             report(progress, "read DICOM", n / max(1, len(entries)))
+            raw = payload()
             try:
-                ds = pydicom.dcmread(io.BytesIO(payload()), force=False)
+                ds = pydicom.dcmread(io.BytesIO(raw), force=False)
             except (InvalidDicomError, EOFError, OSError, ValueError, TypeError, AttributeError):
                 skipped += 1
                 continue
             if "PixelData" not in ds or "ImagePositionPatient" not in ds:
                 skipped += 1
                 continue
+            held += len(raw)
+            if held > max_bytes:
+                raise VolumeError(
+                    f"{source}: its DICOM images hold more than {format_bytes(max_bytes)} "
+                    "(max_bytes)"
+                )
             datasets.append((name, ds))
     if not datasets:
         raise VolumeError(f"{source}: no DICOM image with ImagePositionPatient found")
@@ -91,14 +110,17 @@ def read_dicom(
     for name, ds in datasets:
         groups.setdefault(str(ds.get("SeriesInstanceUID", "")), []).append((name, ds))
     chosen = _choose_series(source, groups, series)
-    volume = _assemble(source, chosen, fill_missing, skipped, progress)
+    volume = _assemble(source, chosen, fill_missing, skipped, progress, max_bytes)
     report(progress, "read DICOM", 1.0)
     return volume
 
 
-def _entries(source: Path, stack: contextlib.ExitStack) -> Iterator[tuple[str, object]]:
+def _entries(
+    source: Path, stack: contextlib.ExitStack, max_bytes: int
+) -> Iterator[tuple[str, object]]:
     """(name, loader) pairs for every candidate file, in a stable order; ``stack`` closes the
-    archive once the loaders have run."""
+    archive once the loaders have run. A zip member declaring more than ``max_bytes`` is refused
+    before it is inflated (zipfile stops inflating at the declared size)."""
     if source.is_dir():
         for path in sorted(p for p in source.rglob("*") if p.is_file()):
             yield str(path), path.read_bytes
@@ -108,8 +130,15 @@ def _entries(source: Path, stack: contextlib.ExitStack) -> Iterator[tuple[str, o
         except zipfile.BadZipFile as exc:
             raise VolumeError(f"{source}: unreadable zip archive: {exc}") from exc
         for info in sorted(archive.infolist(), key=lambda i: i.filename):
-            if not info.is_dir():
-                yield f"{source}:{info.filename}", (lambda i=info: archive.read(i))
+            if info.is_dir():
+                continue
+            if info.file_size > max_bytes:
+                raise VolumeError(
+                    f"{source}: zip member {info.filename!r} declares "
+                    f"{format_bytes(info.file_size)}; the limit is {format_bytes(max_bytes)} "
+                    "(max_bytes)"
+                )
+            yield f"{source}:{info.filename}", (lambda i=info: archive.read(i))
     elif source.is_file():
         yield str(source), source.read_bytes
     else:
@@ -155,12 +184,16 @@ def _geometry_field(name: str, ds, keyword: str, size: int) -> np.ndarray:
     return array
 
 
-def _assemble(source: Path, items: list, fill_missing: bool, skipped: int, progress) -> Volume:
+def _assemble(
+    source: Path, items: list, fill_missing: bool, skipped: int, progress, max_bytes: int
+) -> Volume:
     first_name, first = items[0]
     orientation = _geometry_field(first_name, first, "ImageOrientationPatient", 6)
     pixel_spacing = _geometry_field(first_name, first, "PixelSpacing", 2)
     shape = (int(first.Rows), int(first.Columns))
     modality = str(first.get("Modality", "")).upper()
+    check_claim(source, f"the series ({len(items)} slices of Columns x Rows)",
+                (shape[1], shape[0], len(items)), 4, max_bytes)  # fmt: skip
 
     slices = []
     for n, (name, ds) in enumerate(items):
@@ -208,7 +241,10 @@ def _assemble(source: Path, items: list, fill_missing: bool, skipped: int, progr
     if np.linalg.norm(normal) < 0.5:
         raise VolumeError(f"{first_name}: ImageOrientationPatient rows and columns are parallel")
     normal /= np.linalg.norm(normal)
-    depth = np.array([s.position @ normal for s in slices])
+    with np.errstate(over="ignore", invalid="ignore"):
+        depth = np.array([s.position @ normal for s in slices])
+    if not np.isfinite(depth).all() or not np.isfinite(np.diff(np.sort(depth))).all():
+        raise VolumeError(f"{source}: slice positions are too far apart to form a volume")
     order = np.argsort(depth, kind="stable")
     slices = [slices[i] for i in order]
     depth = depth[order]
@@ -221,22 +257,34 @@ def _assemble(source: Path, items: list, fill_missing: bool, skipped: int, progr
             "(several echoes, phases or acquisitions in one series are not a volume)"
         )
 
-    stack = np.stack([s.pixels.T.astype(np.float32) * s.slope + s.intercept for s in slices], -1)
+    stack = np.empty((shape[1], shape[0], len(slices)), dtype=np.float32)
+    for k, s in enumerate(slices):
+        stack[:, :, k] = s.pixels.T.astype(np.float32) * s.slope + s.intercept
     metadata: dict = {}
     if len(slices) > 1:
-        spacing, slot = _slot_positions(steps, depth, slices)
-        if slot[-1] != len(slices) - 1:
-            missing = sorted(set(range(slot[-1] + 1)) - set(slot.tolist()))
+        spacing, whole = _slot_steps(steps, slices)
+        n_slots = int(whole.sum()) + 1  # slots of the regular grid, counted before any is built
+        if n_slots != len(slices):
+            gap = int(np.argmax(whole > 1))
             if not fill_missing:
-                gap = int(np.argmax(np.diff(slot) > 1))
                 raise VolumeError(
-                    f"{len(missing)} slice(s) missing: gap of {steps[gap]:.3f} mm between "
-                    f"{depth[gap]:.3f} and {depth[gap + 1]:.3f} mm along the slice normal where "
-                    f"the other slices are {spacing:.3f} mm apart (first missing slice index "
-                    f"{missing[0]}); pass fill_missing=True to interpolate them"
+                    f"{n_slots - len(slices)} slice(s) missing: gap of {steps[gap]:.3f} mm "
+                    f"between {depth[gap]:.3f} and {depth[gap + 1]:.3f} mm along the slice "
+                    f"normal where the other slices are {spacing:.3f} mm apart (first missing "
+                    f"slice index {int(whole[:gap].sum()) + 1}); pass fill_missing=True to "
+                    "interpolate them"
                 )
+            if n_slots > MAX_SLICES:
+                raise VolumeError(
+                    f"{source}: the slice positions span {n_slots} slices of {spacing:.3f} mm; "
+                    f"at most {MAX_SLICES} are accepted"
+                )
+            check_claim(source, "the filled series (Columns x Rows x slices)",
+                        (shape[1], shape[0], n_slots), 4, max_bytes)  # fmt: skip
+        slot = np.concatenate([[0], np.cumsum(whole.astype(np.int64))])
+        if n_slots != len(slices):
             stack = _fill_slots(stack, slot)
-            metadata["interpolated_slices"] = missing
+            metadata["interpolated_slices"] = np.setdiff1d(np.arange(n_slots), slot).tolist()
         step_vector = (slices[-1].position - slices[0].position) / slot[-1]
     else:
         spacing = float(first.get("SliceThickness", 0) or 0) or 1.0
@@ -264,8 +312,9 @@ def _assemble(source: Path, items: list, fill_missing: bool, skipped: int, progr
     return Volume(stack, affine, modality if modality in ("CT", "MR") else "unknown", metadata)
 
 
-def _slot_positions(steps: np.ndarray, depth: np.ndarray, slices: list) -> tuple[float, np.ndarray]:
-    """Common spacing and each slice's slot index on the regular grid it belongs to."""
+def _slot_steps(steps: np.ndarray, slices: list) -> tuple[float, np.ndarray]:
+    """Common spacing and, per step between neighbours, how many grid slots it spans (float:
+    the caller checks the total before converting)."""
     spacing = float(np.median(steps))
     ratio = steps / spacing
     whole = np.rint(ratio)
@@ -279,7 +328,7 @@ def _slot_positions(steps: np.ndarray, depth: np.ndarray, slices: list) -> tuple
             f"{steps[b]:.3f} mm apart where the median spacing is {spacing:.3f} mm; "
             "variable-spacing series are not supported"
         )
-    return spacing, np.concatenate([[0], np.cumsum(whole.astype(np.int64))])
+    return spacing, whole
 
 
 def _fill_slots(stack: np.ndarray, slot: np.ndarray) -> np.ndarray:

@@ -2,21 +2,31 @@
 
 Reads 3D scalar NRRD files with ``space directions``/``space origin`` or plain ``spacings``;
 encodings raw, gzip, bzip2 and ascii; ``data file`` as one name, ``LIST`` or the
-``FORMAT min max step [subdim]`` form (``quarter.%d 1 93 1``); ``byte skip`` (including -1 for raw)
-and ``line skip``. Writes attached or detached raw/gzip files with space directions, so that a
-volume round-trips with its geometry. Reference: teem.sourceforge.net/nrrd/format.html (v5).
+``FORMAT min max step [subdim]`` form (``quarter.%d 1 93 1``), each inside the header's folder;
+``byte skip`` (including -1 for raw) and ``line skip``. Sizes are checked before anything is
+allocated and compressed data inflate in bounded steps (:mod:`lattice_core.volume.bounded`).
+Writes attached or detached raw/gzip files with space directions, so that a volume round-trips
+with its geometry. Reference: teem.sourceforge.net/nrrd/format.html (v5).
 """
 
 from __future__ import annotations
 
-import bz2
 import gzip
 import math
 import re
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
+from lattice_core.volume.bounded import (
+    MAX_VOLUME_BYTES,
+    check_claim,
+    check_max_bytes,
+    data_file,
+    inflate_into,
+    read_into,
+)
 from lattice_core.volume.data import Volume, VolumeError
 
 _TYPES = {
@@ -41,10 +51,12 @@ _ENCODINGS = {"raw": "raw", "gzip": "gzip", "gz": "gzip", "bzip2": "bzip2", "bz2
 # recorded by name only.
 _SPACE_ALIASES = {"ras": "right-anterior-superior", "las": "left-anterior-superior",
                   "lps": "left-posterior-superior"}  # fmt: skip
-_MAX_HEADER_BYTES = 1 << 20
+_MAX_HEADER_BYTES = 1 << 20  # the whole header, a data file LIST included
+#: Most detached data files one header may name (one per slice is the usual layout).
+MAX_DATA_FILES = 1 << 16
 
 
-def read_nrrd(path: str | Path) -> Volume:
+def read_nrrd(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume:
     """Read a 3D scalar NRRD (``.nrrd`` or ``.nhdr``) as a Volume in its world space (mm).
 
     Returns a Volume with data in the file's type, indexed with the fastest file axis first, and
@@ -52,19 +64,26 @@ def read_nrrd(path: str | Path) -> Volume:
     ``metadata["space"]`` is the NRRD space name when given.
 
     Args:
-        path: the header file. Detached data files are resolved relative to it. Accepts untrusted
-            input: every malformed field raises VolumeError naming the field and value.
+        path: the header file. Detached data files are resolved relative to it and must lie in
+            its folder. Accepts untrusted input: every malformed field raises VolumeError naming
+            the field and value.
+        max_bytes: largest sample array to allocate; ``sizes`` x the type's size is checked
+            against it before anything is read, and compressed data are inflated in bounded
+            steps straight into that array (default :data:`MAX_VOLUME_BYTES`).
 
     Raises:
         VolumeError for a missing magic line, unsupported dimension/type/encoding, a non-scalar
-        4th axis, missing or short data files, or geometry fields of the wrong size.
+        4th axis, data over ``max_bytes``, compressed data that expand beyond ``sizes``, missing,
+        short or out-of-folder data files, more than :data:`MAX_DATA_FILES` data files, or
+        geometry fields of the wrong size.
     """
     path = Path(path)
+    max_bytes = check_max_bytes(max_bytes)
     try:
-        raw = path.read_bytes()
+        with path.open("rb") as handle:
+            fields, data_start, list_lines = _parse_header(path, handle)
     except OSError as exc:
         raise VolumeError(f"{path}: cannot read: {exc}") from exc
-    fields, data_start, data_lines = _parse_header(path, raw)
     dimension = int(_field(fields, "dimension", path))
     sizes = _ints(fields, "sizes", path)
     if len(sizes) != dimension:
@@ -92,24 +111,34 @@ def read_nrrd(path: str | Path) -> Volume:
         raise VolumeError(f"{path}: 'endian: {endian}' must be little or big")
     if dtype.itemsize > 1:
         dtype = dtype.newbyteorder("<" if endian == "little" else ">")
+    check_claim(path, "'sizes'", sizes, dtype.itemsize, max_bytes)
+    skips = _skips(path, fields, encoding, max_bytes)
+    affine, space = _geometry(path, fields)
 
-    count = int(np.prod(sizes))
-    blobs = _data_blobs(path, fields, raw, data_start, data_lines)
-    if count % len(blobs):
-        raise VolumeError(f"{path}: {count} samples cannot be split over {len(blobs)} data files")
-    per_file = count // len(blobs)
-    chunks = []
-    for name, blob in blobs:
-        chunk = _decode(blob, encoding, dtype, name, fields, per_file)
-        if chunk.size < per_file:
+    count = math.prod(sizes)
+    names, n_files = _data_files(path, fields, list_lines)
+    if count % n_files:
+        raise VolumeError(f"{path}: {count} samples cannot be split over {n_files} data files")
+    per_file = count // n_files
+    values = np.empty(count, dtype=dtype)
+    samples = memoryview(values).cast("B")
+    step = per_file * dtype.itemsize
+    for index, name in enumerate(names):
+        file = path if name is None else data_file(path, name)
+        target = values[index * per_file : (index + 1) * per_file]
+        out = samples[index * step : (index + 1) * step]
+        try:
+            with file.open("rb") as handle:
+                handle.seek(data_start if name is None else 0)
+                got = _read_samples(handle, encoding, skips, target, out, file)
+        except OSError as exc:
+            raise VolumeError(f"{path}: data file {file} cannot be read: {exc}") from exc
+        if got < per_file:
             raise VolumeError(
-                f"{name}: holds {chunk.size} samples where 'sizes' needs {per_file} per data file"
+                f"{file}: holds {got} samples where 'sizes' needs {per_file} per data file"
             )
-        chunks.append(chunk)
-    values = np.concatenate(chunks) if len(chunks) > 1 else chunks[0]
     data = values.reshape(sizes[::-1]).transpose(2, 1, 0)
     data = data.astype(dtype.newbyteorder("="), copy=False)
-    affine, space = _geometry(path, fields)
     metadata = {"format": "NRRD", "space": space}
     return Volume(data, affine, "unknown", metadata)
 
@@ -172,22 +201,26 @@ def _num(value: float) -> str:
     return repr(float(value))
 
 
-def _parse_header(path: Path, raw: bytes) -> tuple[dict[str, str], int, list[str]]:
-    """Header fields, byte offset of attached data, and lines following a ``data file: LIST``."""
-    if not raw.startswith(b"NRRD000"):
+def _parse_header(path: Path, handle) -> tuple[dict[str, str], int, list[str]]:
+    """Header fields, byte offset of attached data, and lines following a ``data file: LIST``.
+
+    Reads at most :data:`_MAX_HEADER_BYTES` from ``handle`` (the whole header, list included).
+    """
+    if not handle.read(7) == b"NRRD000":
         raise VolumeError(f"{path}: not a NRRD file (no NRRD000x magic line)")
+    handle.seek(0)
     fields: dict[str, str] = {}
-    offset = 0
     list_lines: list[str] = []
     in_list = False
-    while offset < len(raw):
-        end = raw.find(b"\n", offset)
-        if end < 0:
-            end = len(raw)
-        if end - offset > _MAX_HEADER_BYTES:
-            raise VolumeError(f"{path}: header line longer than {_MAX_HEADER_BYTES} bytes")
-        line = raw[offset:end].decode("latin-1").rstrip("\r")
-        offset = end + 1
+    budget = _MAX_HEADER_BYTES
+    while True:
+        raw = handle.readline(budget + 1)
+        if not raw:
+            break
+        budget -= len(raw)
+        if budget < 0:
+            raise VolumeError(f"{path}: header longer than {_MAX_HEADER_BYTES} bytes")
+        line = raw.decode("latin-1").rstrip("\n").rstrip("\r")
         if in_list:
             if line:
                 list_lines.append(line)
@@ -204,7 +237,7 @@ def _parse_header(path: Path, raw: bytes) -> tuple[dict[str, str], int, list[str
         fields[key.strip().lower()] = value.strip()
         if key.strip().lower() in ("data file", "datafile") and value.strip().startswith("LIST"):
             in_list = True
-    return fields, offset, list_lines
+    return fields, handle.tell(), list_lines
 
 
 def _field(fields: dict[str, str], name: str, path: Path) -> str:
@@ -230,14 +263,19 @@ def _drop_axis(fields: dict[str, str]) -> None:
         fields["space directions"] = fields["space directions"].split(None, 1)[-1]
 
 
-def _data_blobs(path: Path, fields, raw: bytes, data_start: int, list_lines: list[str]):
-    """(name, bytes) for each data file in order; attached data when no 'data file' field."""
+def _data_files(path: Path, fields, list_lines: list[str]) -> tuple[Iterable[str | None], int]:
+    """The data file names in order (None: the data follow the header) and how many there are.
+
+    A ``FORMAT min max step`` range is counted arithmetically and expanded lazily, so a header
+    claiming ten million files costs nothing before it is refused.
+    """
     spec = fields.get("data file", fields.get("datafile"))
     if spec is None:
-        return [(str(path), raw[data_start:])]
+        return [None], 1
     parts = spec.split()
     if parts[0] == "LIST":
-        names = list_lines
+        names: Iterable[str] = list_lines
+        n_files = len(list_lines)
     elif len(parts) >= 4 and "%" in parts[0]:
         try:
             start, stop, step = int(parts[1]), int(parts[2]), int(parts[3])
@@ -247,54 +285,78 @@ def _data_blobs(path: Path, fields, raw: bytes, data_start: int, list_lines: lis
             raise VolumeError(f"{path}: 'data file: {spec}' has an empty or endless range")
         if not re.fullmatch(r"[^%]*%0?\d*d[^%]*", parts[0]):
             raise VolumeError(f"{path}: 'data file: {spec}' needs exactly one %d conversion")
-        names = [parts[0] % n for n in range(start, stop + (1 if step > 0 else -1), step)]
+        n_files = (stop - start) // step + 1
+        pattern = parts[0]
+        names = (pattern % (start + i * step) for i in range(min(n_files, MAX_DATA_FILES)))
     else:
-        names = [spec]
-    blobs = []
-    for name in names:
-        file = path.parent / name
-        try:
-            blobs.append((str(file), file.read_bytes()))
-        except OSError as exc:
-            raise VolumeError(f"{path}: data file {file} cannot be read: {exc}") from exc
-    return blobs
+        names, n_files = [spec], 1
+    if not 1 <= n_files <= MAX_DATA_FILES:
+        raise VolumeError(
+            f"{path}: 'data file' lists {n_files} files; 1..{MAX_DATA_FILES} are accepted"
+        )
+    return names, n_files
 
 
-def _decode(
-    blob: bytes, encoding: str, dtype: np.dtype, name: str, fields, count: int
-) -> np.ndarray:
-    """The first ``count`` samples of one data file (fewer when the file is short)."""
+def _skips(path: Path, fields, encoding: str, max_bytes: int) -> tuple[int, int]:
+    """(line skip, byte skip), checked: byte skip -1 only for raw data, both within budget."""
     try:
         line_skip = int(fields.get("line skip", fields.get("lineskip", "0")))
         byte_skip = int(fields.get("byte skip", fields.get("byteskip", "0")))
     except ValueError as exc:
-        raise VolumeError(f"{name}: 'line skip' / 'byte skip' must be integers") from exc
+        raise VolumeError(f"{path}: 'line skip' / 'byte skip' must be integers") from exc
+    if line_skip < 0 or line_skip > _MAX_HEADER_BYTES:
+        raise VolumeError(f"{path}: 'line skip: {line_skip}' must be in 0..{_MAX_HEADER_BYTES}")
+    if byte_skip == -1 and encoding != "raw":
+        raise VolumeError(f"{path}: 'byte skip: -1' is only allowed with raw encoding")
+    if byte_skip < -1 or byte_skip > max_bytes:
+        raise VolumeError(f"{path}: 'byte skip: {byte_skip}' must be -1 or in 0..max_bytes")
+    return line_skip, byte_skip
+
+
+def _read_samples(
+    handle, encoding: str, skips: tuple[int, int], target: np.ndarray, out: memoryview, name
+) -> int:
+    """Fill ``target`` (and its byte view ``out``) from one data file; returns samples read."""
+    line_skip, byte_skip = skips
     for _ in range(line_skip):
-        end = blob.find(b"\n")
-        if end < 0:
+        line = handle.readline(_MAX_HEADER_BYTES)
+        if not line.endswith(b"\n"):
             raise VolumeError(f"{name}: fewer lines than 'line skip: {line_skip}'")
-        blob = blob[end + 1 :]
-    try:
-        if encoding == "gzip":
-            blob = gzip.decompress(blob)
-        elif encoding == "bzip2":
-            blob = bz2.decompress(blob)
-    except (OSError, EOFError, ValueError) as exc:
-        raise VolumeError(f"{name}: {encoding} data cannot be decompressed: {exc}") from exc
+    itemsize = target.dtype.itemsize
     if encoding == "ascii":
+        return _read_ascii(handle, target, name)
+    if encoding != "raw":
+        return inflate_into(handle, encoding, out, skip=byte_skip, name=name) // itemsize
+    if byte_skip == -1:  # the samples are the last bytes of the file
+        start = handle.tell()
+        handle.seek(max(start, handle.seek(0, 2) - len(out)))
+    else:
+        handle.seek(byte_skip, 1)
+    return read_into(handle, out) // itemsize
+
+
+def _read_ascii(handle, target: np.ndarray, name) -> int:
+    """Parse whitespace-separated numbers into ``target``, a megabyte of text at a time; returns
+    how many were read (text after ``len(target)`` numbers is ignored)."""
+    filled, carry = 0, b""
+    while filled < len(target):
+        block = handle.read(1 << 20)
+        text = carry + block
+        if block:  # keep a number cut by the block boundary for the next round
+            cut = max(text.rfind(b" "), text.rfind(b"\n"), text.rfind(b"\t"), text.rfind(b"\r"))
+            text, carry = (text[: cut + 1], text[cut + 1 :]) if cut >= 0 else (b"", text)
+            if len(carry) > 4096:
+                raise VolumeError(f"{name}: ascii data is not a list of numbers")
         try:
-            values = np.array(blob.decode("ascii").split()[:count], dtype=np.float64)
-            return values.astype(dtype)
+            numbers = np.array(text.decode("ascii").split(), dtype=np.float64)
         except (UnicodeDecodeError, ValueError) as exc:
             raise VolumeError(f"{name}: ascii data is not a list of numbers") from exc
-    if byte_skip == -1:
-        if encoding != "raw":
-            raise VolumeError(f"{name}: 'byte skip: -1' is only allowed with raw encoding")
-        return np.frombuffer(blob[max(0, len(blob) - count * dtype.itemsize) :], dtype=dtype)
-    if byte_skip < 0:
-        raise VolumeError(f"{name}: 'byte skip: {byte_skip}' must be -1 or >= 0")
-    blob = blob[byte_skip : byte_skip + count * dtype.itemsize]
-    return np.frombuffer(blob[: len(blob) - len(blob) % dtype.itemsize], dtype=dtype)
+        take = min(len(numbers), len(target) - filled)
+        target[filled : filled + take] = numbers[:take]
+        filled += take
+        if not block:
+            break
+    return filled
 
 
 def _vectors(text: str, path: Path, name: str) -> list[np.ndarray | None]:

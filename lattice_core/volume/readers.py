@@ -7,14 +7,22 @@ made from the same volume therefore line up. ``metadata["space"]`` names the fra
 
 from __future__ import annotations
 
-import re
+import math
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from lattice_core.volume.bounded import (
+    MAX_VOLUME_BYTES,
+    check_claim,
+    check_max_bytes,
+    format_bytes,
+    read_into,
+)
 from lattice_core.volume.data import Progress, Volume, VolumeError, spacing_affine
 from lattice_core.volume.dicom import read_dicom
+from lattice_core.volume.metaimage import read_metaimage
 from lattice_core.volume.nrrd import read_nrrd
 
 #: Suffixes read by :func:`read_volume` (besides folders and zip archives of DICOM files).
@@ -23,13 +31,6 @@ SUFFIXES = (".dcm", ".nii", ".nii.gz", ".hdr", ".img", ".nrrd", ".nhdr", ".mhd",
 
 # NIfTI xyzt_units spatial codes -> millimetres per unit (0 = unknown, read as mm).
 _NIFTI_UNITS_MM = {"unknown": 1.0, "meter": 1000.0, "mm": 1.0, "micron": 1e-3}
-
-_META_TYPES = {
-    "MET_CHAR": np.int8, "MET_UCHAR": np.uint8, "MET_SHORT": np.int16, "MET_USHORT": np.uint16,
-    "MET_INT": np.int32, "MET_UINT": np.uint32, "MET_LONG": np.int32, "MET_ULONG": np.uint32,
-    "MET_LONG_LONG": np.int64, "MET_ULONG_LONG": np.uint64, "MET_FLOAT": np.float32,
-    "MET_DOUBLE": np.float64,
-}  # fmt: skip
 
 
 def read_volume(
@@ -42,6 +43,7 @@ def read_volume(
     shape: tuple[int, int, int] | None = None,
     dtype: str | None = None,
     progress: Progress | None = None,
+    max_bytes: int = MAX_VOLUME_BYTES,
 ) -> Volume:
     """Read ``path`` as a Volume, choosing the reader from what the path is.
 
@@ -61,11 +63,18 @@ def read_volume(
         fill_missing: DICOM only: interpolate missing slices instead of raising.
         shape, dtype: bare ``.raw`` only: (I, J, K) with I fastest in the file, numpy dtype name.
         progress: optional ``progress(stage, fraction)`` callback.
+        max_bytes: largest voxel array a reader allocates (default 2 GiB,
+            :data:`~lattice_core.volume.bounded.MAX_VOLUME_BYTES`). What a header claims
+            (dimensions x bytes per sample, slice counts, file lists) is checked against it
+            before anything is allocated or decompressed; peak memory stays within about twice
+            it.
 
     Raises:
-        VolumeError naming the file and the problem (unknown suffix, missing geometry, bad header).
+        VolumeError naming the file and the problem (unknown suffix, missing geometry, bad header,
+        a claim over ``max_bytes``).
     """
     path = Path(path)
+    max_bytes = check_max_bytes(max_bytes)
     name = path.name.lower()
     has_geometry = not (name.endswith(".npy") or name.endswith(".raw"))
     if spacing is not None and has_geometry:
@@ -75,25 +84,29 @@ def read_volume(
     if modality is not None and modality not in ("CT", "MR"):
         raise VolumeError(f"modality={modality!r} must be 'CT' or 'MR'")
     if path.is_dir() or name.endswith(".dcm") or (path.is_file() and zipfile.is_zipfile(path)):
-        volume = read_dicom(path, series=series, fill_missing=fill_missing, progress=progress)
+        volume = read_dicom(
+            path, series=series, fill_missing=fill_missing, progress=progress, max_bytes=max_bytes
+        )
     elif not path.exists():
         raise VolumeError(f"{path}: no such file or folder")
     elif name.endswith((".nii", ".nii.gz", ".hdr", ".img")):
-        volume = read_nifti(path)
+        volume = read_nifti(path, max_bytes=max_bytes)
     elif name.endswith((".nrrd", ".nhdr")):
-        volume = read_nrrd(path)
+        volume = read_nrrd(path, max_bytes=max_bytes)
     elif name.endswith((".mhd", ".mha")):
-        volume = read_metaimage(path)
+        volume = read_metaimage(path, max_bytes=max_bytes)
     elif name.endswith(".raw"):
         sibling = path.with_suffix(".mhd")
         if sibling.exists() and shape is None:
-            volume = read_metaimage(sibling)
+            volume = read_metaimage(sibling, max_bytes=max_bytes)
         else:
-            volume = read_raw(path, shape=shape, dtype=dtype, spacing=spacing)
+            volume = read_raw(path, shape=shape, dtype=dtype, spacing=spacing, max_bytes=max_bytes)
     elif name.endswith(".npy"):
-        volume = read_npy(path, spacing=spacing)
+        volume = read_npy(path, spacing=spacing, max_bytes=max_bytes)
     elif _is_dicom_file(path):
-        volume = read_dicom(path, series=series, fill_missing=fill_missing, progress=progress)
+        volume = read_dicom(
+            path, series=series, fill_missing=fill_missing, progress=progress, max_bytes=max_bytes
+        )
     else:
         raise VolumeError(f"{path}: unknown volume format; expected a DICOM folder/zip or one of "
                           f"{', '.join(SUFFIXES)}")  # fmt: skip
@@ -108,7 +121,7 @@ def _is_dicom_file(path: Path) -> bool:
     return head[128:132] == b"DICM"
 
 
-def read_nifti(path: str | Path) -> Volume:
+def read_nifti(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume:
     """Read a NIfTI-1/2 (or Analyze) image with nibabel; affine in mm, space RAS.
 
     The affine is nibabel's best affine (sform, else qform, else the voxel sizes), scaled to mm
@@ -116,10 +129,15 @@ def read_nifti(path: str | Path) -> Volume:
     ``scl_slope``/``scl_inter``, which nibabel applies (float result). A 4D image with one volume
     is squeezed; more volumes raise VolumeError. The free-text ``descrip``/``aux_file`` fields are
     not read.
+
+    Accepts untrusted input: the header is parsed first (:func:`_check_nifti_header`) and its
+    data shape and extension sizes are checked against ``max_bytes`` before nibabel reads them.
     """
     import nibabel as nib
 
     path = Path(path)
+    max_bytes = check_max_bytes(max_bytes)
+    _check_nifti_header(path, max_bytes)
     try:
         image = nib.load(str(path))
         data = np.asanyarray(image.dataobj)
@@ -127,8 +145,6 @@ def read_nifti(path: str | Path) -> Volume:
         raise VolumeError(f"{path}: cannot read NIfTI/Analyze image: {exc}") from exc
     if data.ndim == 4 and data.shape[3] == 1:
         data = data[..., 0]
-    if data.ndim != 3:
-        raise VolumeError(f"{path}: image has shape {data.shape}; a single 3D volume is needed")
     affine = np.array(image.affine, dtype=np.float64)
     header = image.header
     metadata: dict = {"format": "NIfTI" if "nifti" in type(image).__name__.lower() else "Analyze"}
@@ -143,96 +159,120 @@ def read_nifti(path: str | Path) -> Volume:
     return Volume(data, affine, "unknown", metadata)
 
 
-def _meta_header(path: Path) -> tuple[dict[str, str], int]:
-    """MetaImage header fields and the byte offset where the header ends."""
-    raw = path.read_bytes()
-    fields: dict[str, str] = {}
-    offset = 0
-    while offset < len(raw):
-        end = raw.find(b"\n", offset)
-        end = len(raw) if end < 0 else end
-        line = raw[offset:end].decode("latin-1").strip()
-        offset = end + 1
-        key, sep, value = line.partition("=")
-        if not sep:
-            raise VolumeError(f"{path}: malformed MetaImage header line {line[:80]!r}")
-        fields[key.strip()] = value.strip()
-        if key.strip() == "ElementDataFile":
-            break
-    return fields, offset
+def _check_nifti_header(path: Path, max_bytes: int) -> None:
+    """Refuse a NIfTI/Analyze file whose header claims more than ``max_bytes`` of samples, is not
+    a single 3D volume, or whose extensions (read whole by nibabel, even from a compressed
+    stream) add up to more than ``max_bytes``. Reads the header's own bytes only."""
+    import nibabel as nib
+    from nibabel.openers import ImageOpener
+
+    lower = path.name.lower()
+    header_path = path.with_suffix(".hdr") if lower.endswith(".img") else path
+    try:
+        with ImageOpener(str(header_path), "rb") as handle:
+            block = handle.read(540)
+            size = int.from_bytes(block[:4], "little")
+            if size not in (348, 540):
+                size = int.from_bytes(block[:4], "big")
+            if size not in (348, 540) or len(block) < size:
+                raise VolumeError(f"{header_path}: not a NIfTI/Analyze header (sizeof_hdr={size})")
+            magic = block[344:347] if size == 348 else block[4:7]
+            if size == 540:
+                klass = nib.Nifti2Header
+            elif magic in (b"n+1", b"ni1"):
+                klass = nib.Nifti1Header
+            else:
+                klass = nib.AnalyzeHeader
+            header = klass(block[:size], check=False)
+            shape = header.get_data_shape()
+            itemsize = header.get_data_dtype().itemsize
+            slope, inter = header.get_slope_inter()
+            if slope not in (None, 1.0) or inter not in (None, 0.0):
+                itemsize = max(itemsize, 8)  # nibabel returns scaled samples as floats
+            if not (len(shape) == 3 or (len(shape) == 4 and shape[3] == 1)):
+                raise VolumeError(f"{path}: image has shape {shape}; a single 3D volume is needed")
+            check_claim(path, "the header", shape, itemsize, max_bytes)
+            if klass is not nib.AnalyzeHeader:
+                handle.seek(size)
+                _check_nifti_extensions(path, handle, header, magic, size, max_bytes)
+    except VolumeError:
+        raise
+    except Exception as exc:  # nibabel's HeaderDataError, OSError, gzip errors
+        raise VolumeError(f"{path}: cannot read NIfTI/Analyze header: {exc}") from exc
 
 
-def read_metaimage(path: str | Path) -> Volume:
-    """Read a MetaImage ``.mhd``/``.mha`` with VTK; geometry from its header.
+def _check_nifti_extensions(path, handle, header, magic: bytes, size: int, max_bytes: int) -> None:
+    """Walk the extension headers as nibabel will read them (skipping their contents)."""
+    status = handle.read(4)
+    if len(status) < 4 or status[0] == 0:
+        return
+    single = magic in (b"n+1", b"n+2")
+    remaining = int(header.get_data_offset()) - size - 4 if single else -1
+    total = 0
+    while remaining >= 16 or remaining < 0:
+        head = handle.read(8)
+        if len(head) < 8:
+            return
+        esize = int.from_bytes(head[:4], "little" if header.endianness == "<" else "big",
+                               signed=True)  # fmt: skip
+        if esize < 8:
+            return  # nibabel refuses it
+        total += esize
+        if total > max_bytes:
+            raise VolumeError(
+                f"{path}: NIfTI extensions claim {format_bytes(total)} or more; the limit is "
+                f"{format_bytes(max_bytes)} (max_bytes)"
+            )
+        handle.seek(esize - 8, 1)
+        remaining -= esize
 
-    The header's TransformMatrix is read as ITK writes it: row ``r`` holds the world direction of
-    index axis ``r`` (VTK's reader exposes it transposed). Offset is the world position of sample
-    0; ElementSpacing scales each axis.
+
+def read_npy(
+    path: str | Path,
+    *,
+    spacing: tuple[float, float, float] | None,
+    max_bytes: int = MAX_VOLUME_BYTES,
+) -> Volume:
+    """Read a 3D ``.npy`` array (axes i, j, k) with the given ``spacing`` (mm), origin 0.
+
+    The header's shape and dtype are read first (``numpy.lib.format``) and checked against
+    ``max_bytes`` and against the bytes the file holds; only then is the array read.
     """
-    import vtk
-    from vtk.util.numpy_support import vtk_to_numpy
+    from numpy.lib import format as npy
 
     path = Path(path)
-    try:
-        fields, _ = _meta_header(path)
-    except OSError as exc:
-        raise VolumeError(f"{path}: cannot read: {exc}") from exc
-    ndims = int(fields.get("NDims", "0") or 0)
-    if ndims != 3:
-        raise VolumeError(f"{path}: NDims={ndims}; 3D volumes only")
-    if int(fields.get("ElementNumberOfChannels", "1")) != 1:
-        raise VolumeError(f"{path}: multi-channel images are not scalar volumes")
-    if fields.get("ElementType") not in _META_TYPES:
-        raise VolumeError(f"{path}: ElementType={fields.get('ElementType')} is not supported")
-    dims = _meta_numbers(path, fields, "DimSize", 3, int)
-    spacing = _meta_numbers(path, fields, "ElementSpacing", 3, float, default=[1.0] * 3)
-    offset = _meta_numbers(path, fields, "Offset", 3, float,
-                           default=_meta_numbers(path, fields, "Position", 3, float,
-                                                 default=[0.0] * 3))  # fmt: skip
-    matrix = _meta_numbers(path, fields, "TransformMatrix", 9, float,
-                           default=_meta_numbers(path, fields, "Rotation", 9, float,
-                                                 default=[1, 0, 0, 0, 1, 0, 0, 0, 1]))  # fmt: skip
-    reader = vtk.vtkMetaImageReader()
-    reader.SetFileName(str(path))
-    reader.Update()
-    image = reader.GetOutput()
-    scalars = image.GetPointData().GetScalars() if image is not None else None
-    if scalars is None or tuple(image.GetDimensions()) != tuple(dims):
-        raise VolumeError(f"{path}: VTK could not read the image data (missing or short data file)")
-    flat = vtk_to_numpy(scalars)
-    data = flat.reshape(dims[::-1]).transpose(2, 1, 0).copy()
-    affine = np.eye(4)
-    directions = np.array(matrix, dtype=np.float64).reshape(3, 3)
-    affine[:3, :3] = directions.T * np.array(spacing)
-    affine[:3, 3] = offset
-    orientation = fields.get("AnatomicalOrientation")
-    space = orientation if orientation and re.fullmatch(r"[RLAPSI]{3}", orientation) else None
-    return Volume(data, affine, "unknown", {"format": "MetaImage", "space": space})
-
-
-def _meta_numbers(path: Path, fields, key: str, size: int, kind, default=None) -> list:
-    if key not in fields:
-        if default is None:
-            raise VolumeError(f"{path}: MetaImage field {key} is missing")
-        return list(default)
-    try:
-        values = [kind(float(v)) if kind is int else kind(v) for v in fields[key].split()]
-    except ValueError as exc:
-        raise VolumeError(f"{path}: {key} = {fields[key]!r} is not numeric") from exc
-    if len(values) != size or not np.isfinite(values).all():
-        raise VolumeError(f"{path}: {key} needs {size} finite values, got {fields[key]!r}")
-    return values
-
-
-def read_npy(path: str | Path, *, spacing: tuple[float, float, float] | None) -> Volume:
-    """Read a 3D ``.npy`` array (axes i, j, k) with the given ``spacing`` (mm), origin 0."""
-    path = Path(path)
+    max_bytes = check_max_bytes(max_bytes)
     if spacing is None:
         raise VolumeError(f"{path}: .npy holds no geometry; give spacing=(si, sj, sk) in mm")
     try:
-        data = np.load(path, allow_pickle=False)
+        with path.open("rb") as handle:
+            version = npy.read_magic(handle)
+            if version == (1, 0):
+                shape, fortran, dtype = npy.read_array_header_1_0(handle)
+            elif version == (2, 0):
+                shape, fortran, dtype = npy.read_array_header_2_0(handle)
+            else:
+                raise VolumeError(f"{path}: .npy format version {version} is not supported")
+            if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None:
+                raise VolumeError(f"{path}: .npy dtype {dtype} is not a plain number type")
+            if len(shape) != 3:
+                raise VolumeError(f"{path}: .npy holds shape {shape}; a 3D array is needed")
+            nbytes = check_claim(path, "the .npy header", shape, dtype.itemsize, max_bytes)
+            start = handle.tell()
+            present = handle.seek(0, 2) - start
+            if present < nbytes:
+                raise VolumeError(
+                    f"{path}: .npy header claims {format_bytes(nbytes)} but the file holds "
+                    f"{format_bytes(present)} of data"
+                )
+            handle.seek(start)
+            flat = np.empty(math.prod(shape), dtype=dtype)
+            read_into(handle, memoryview(flat).cast("B"))
+    except VolumeError:
+        raise
     except (OSError, ValueError) as exc:
         raise VolumeError(f"{path}: cannot read .npy: {exc}") from exc
+    data = flat.reshape(shape, order="F" if fortran else "C")
     return Volume(data, spacing_affine(spacing), "unknown", {"format": "npy"})
 
 
@@ -242,9 +282,14 @@ def read_raw(
     shape: tuple[int, int, int] | None,
     dtype: str | None,
     spacing: tuple[float, float, float] | None,
+    max_bytes: int = MAX_VOLUME_BYTES,
 ) -> Volume:
-    """Read headerless samples (I fastest, then J, then K) of ``dtype`` with ``spacing`` (mm)."""
+    """Read headerless samples (I fastest, then J, then K) of ``dtype`` with ``spacing`` (mm).
+
+    ``shape`` x the dtype's size is checked against ``max_bytes`` before reading.
+    """
     path = Path(path)
+    max_bytes = check_max_bytes(max_bytes)
     if shape is None or dtype is None or spacing is None:
         raise VolumeError(
             f"{path}: a bare .raw file needs shape=(I, J, K), dtype and spacing (or a .mhd header)"
@@ -256,7 +301,8 @@ def read_raw(
     shape = tuple(int(n) for n in shape)
     if len(shape) != 3 or min(shape) < 1:
         raise VolumeError(f"shape={shape} must be three positive sizes")
-    count = int(np.prod(shape))
+    check_claim(path, "shape", shape, kind.itemsize, max_bytes)
+    count = math.prod(shape)
     data = np.fromfile(path, dtype=kind, count=count)
     if data.size != count:
         raise VolumeError(f"{path}: holds {data.size} samples of {kind}, shape needs {count}")
