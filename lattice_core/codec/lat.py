@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from lattice_core.codec import geometry
+from lattice_core.codec.budget import check_room, header_floor, remaining_floor
 from lattice_core.codec.connectivity import DecoderIO, EncoderIO, traverse
 from lattice_core.codec.errors import (
     MAX_CORNERS,
@@ -44,10 +45,6 @@ FLAG_GRID_F64 = 1 << 5
 _KNOWN_FLAGS = 0x3F
 MIN_POSITION_BITS, MAX_POSITION_BITS = 8, 24
 DEFAULT_POSITION_BITS = 12
-#: A valid stream satisfies 3 * vertex_count + face_count <= this * (payload_length + 16): every
-#: vertex costs at least three coded decisions and every face one, and no decision costs less
-#: than -log2(4081/4096) bits. The decoder rejects headers that break it before decoding.
-ELEMENTS_PER_PAYLOAD_BYTE = 1600
 
 
 @dataclass(frozen=True)
@@ -310,7 +307,11 @@ def decode(
 
     Accepts untrusted input: any malformed, truncated, corrupted or oversized stream raises
     :class:`CodecError` (offset, field, reason) before anything large is allocated, and the
-    decoded mesh is validated by LatticeMesh (its errors become CodecError too).
+    decoded mesh is validated by LatticeMesh (its errors become CodecError too). Counts that the
+    payload cannot hold are refused before decoding starts, and again after the connectivity
+    (:mod:`lattice_core.codec.budget`), so the work done is bounded by the bytes present: at
+    most about 300 faces and 500 vertices per payload byte, which a forged stream of zeros
+    reaches. Valid meshes take far more (a flat grid, the extreme, 0.3 bit per vertex).
     """
     return decode_with_info(data, max_vertices=max_vertices, max_faces=max_faces)[0]
 
@@ -378,12 +379,18 @@ def decode_with_info(
         raise CodecError(
             end, "checksum", f"crc32 is 0x{computed:08x}, stream says 0x{stored:08x} (corrupted)"
         )
-    if 3 * n_vertices + n_faces > ELEMENTS_PER_PAYLOAD_BYTE * (payload_length + 16):
-        raise CodecError(
-            start,
-            "payload_length",
-            f"{payload_length} bytes cannot hold {n_vertices} vertices and {n_faces} faces",
-        )
+    sections = {
+        "vertex_weights": bool(flags & FLAG_VERTEX_WEIGHTS),
+        "edge_weights": bool(flags & FLAG_EDGE_WEIGHTS),
+        "order": bool(flags & FLAG_ORDER),
+    }
+    check_room(
+        *header_floor(n_vertices, n_faces, **sections),
+        payload_length,
+        offset=start,
+        field="payload_length",
+        what=f"{n_vertices} vertices and {n_faces} faces",
+    )
 
     section = ["connectivity"]
 
@@ -396,6 +403,16 @@ def decode_with_info(
         return CodecError(dec.pos, section[0], reason)
 
     trav = traverse(DecoderIO(dec, fail), n_vertices, n_faces, fail)
+    canon_edges = canonical_edges(trav.faces, n_vertices)
+    face_sizes = [len(face) for face in trav.faces]
+    check_room(
+        *remaining_floor(n_vertices, face_sizes, len(canon_edges), **sections),
+        dec.available(),
+        offset=dec.pos,
+        field="positions",
+        what=" + ".join(["positions"] + [name for name, on in sections.items() if on])
+        + f" of {n_vertices} vertices and {n_faces} faces",
+    )
     plan = geometry.prediction_plan(trav)
     section[0] = "positions"
     if grid is None:
@@ -406,7 +423,6 @@ def decode_with_info(
     if flags & FLAG_VERTEX_WEIGHTS:
         section[0] = "vertex_weights"
         vertex_weights = geometry.decode_weights(dec, n_vertices, lossless)
-    canon_edges = canonical_edges(trav.faces, n_vertices)
     edge_weights = None
     if flags & FLAG_EDGE_WEIGHTS:
         section[0] = "edge_weights"

@@ -162,6 +162,10 @@ class RangeDecoder:
                 self.code = ((self.code << 8) | self._byte()) & MASK32
         return value
 
+    def available(self) -> int:
+        """Bytes the decoder may still read: the rest of the payload and the padding left."""
+        return self.end - self.pos + MAX_PADDING - self.padding
+
     def check_end(self) -> None:
         if self.pos != self.end:
             raise self.fail(

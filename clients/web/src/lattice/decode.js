@@ -4,6 +4,7 @@
 
 import { LatticeMeshError } from "./topology.js";
 import { createLatticeMesh } from "./mesh.js";
+import { headerFloor, remainingFloor, shortfall } from "./budget.js";
 
 /** A malformed, truncated, corrupted or oversized .lat stream. */
 export class CodecError extends Error {
@@ -34,6 +35,19 @@ const ORDER = 16;
 const GRID_F64 = 32;
 const FLT_MAX = 3.4028234663852886e38;
 const UTF8 = new TextDecoder("utf-8", { fatal: true });
+
+/**
+ * Refuse counts that `available` more payload bytes cannot hold (budget.js says why).
+ * @param {[number, number]} floor
+ * @param {number} available
+ * @param {number} offset
+ * @param {string} field
+ * @param {string} what
+ */
+function checkRoom(floor, available, offset, field, what) {
+  const least = shortfall(floor, available);
+  if (least) throw new CodecError(offset, field, `${available} bytes cannot hold ${what} (that needs ${least} or more)`);
+}
 
 /** Bounds-checked cursor over the header. */
 class Reader {
@@ -192,6 +206,11 @@ class RangeDecoder {
     this.range = 0xffffffff;
     this.code = 0;
     for (let k = 0; k < 4; k++) this.code = ((this.code << 8) | this.byte()) >>> 0;
+  }
+
+  /** Bytes the decoder may still read: the rest of the payload and the padding left. */
+  available() {
+    return this.end - this.pos + 4 - this.padding;
   }
 
   byte() {
@@ -650,14 +669,26 @@ export function decodeLattice(data, { maxVertices = MAX_VERTICES, maxFaces = MAX
     const hex = (/** @type {number} */ x) => `0x${x.toString(16).padStart(8, "0")}`;
     throw new CodecError(end, "checksum", `crc32 is ${hex(computed)}, stream says ${hex(stored)} (corrupted)`);
   }
-  if (3 * nVertices + nFaces > 1600 * (payloadLength + 16)) {
-    throw new CodecError(start, "payload_length", `${payloadLength} bytes cannot hold ${nVertices} vertices and ${nFaces} faces`);
-  }
+  const sections = {
+    vertexWeights: Boolean(flags & VERTEX_WEIGHTS),
+    edgeWeights: Boolean(flags & EDGE_WEIGHTS),
+    order: Boolean(flags & ORDER),
+  };
+  checkRoom(headerFloor(nVertices, nFaces, sections), payloadLength, start, "payload_length", `${nVertices} vertices and ${nFaces} faces`);
 
   const where = { section: "connectivity" };
   const dec = new RangeDecoder(data, start, end, where);
   const fail = (/** @type {string} */ reason) => new CodecError(dec.pos, where.section, reason);
   const trav = traverse(dec, nVertices, nFaces, fail);
+  const canonEdges = sortedEdgeKeys(trav.faces, nVertices);
+  const names = ["positions", ...[["vertex_weights", sections.vertexWeights], ["edge_weights", sections.edgeWeights], ["order", sections.order]].filter(([, on]) => on).map(([name]) => name)];
+  checkRoom(
+    remainingFloor(nVertices, trav.faces, canonEdges.length, sections),
+    dec.available(),
+    dec.pos,
+    "positions",
+    `${names.join(" + ")} of ${nVertices} vertices and ${nFaces} faces`,
+  );
   const plan = predictionPlan(trav);
   where.section = "positions";
   const q = decodePositions(dec, plan, grid ? grid.counts : null, fail);
@@ -671,7 +702,6 @@ export function decodeLattice(data, { maxVertices = MAX_VERTICES, maxFaces = MAX
     where.section = "vertex_weights";
     vertexWeights = decodeWeights(dec, nVertices, lossless);
   }
-  const canonEdges = sortedEdgeKeys(trav.faces, nVertices);
   /** @type {Float64Array | null} */
   let canonEdgeWeights = null;
   if (flags & EDGE_WEIGHTS) {
