@@ -1,7 +1,7 @@
 """Recorded instruction replay: .lrec recordings of sessions, players, live replay sessions.
 
 - :mod:`replay.format`: the .lrec file (docs/format.md, "Recordings (.lrec)"): reading with
-  damage reports, and the frame writer;
+  damage reports, within :class:`~replay.format.RecordingLimits`, and the frame writer;
 - :mod:`replay.recorder`: export a session from a server's store, or record it live;
 - :mod:`replay.player`: :class:`~replay.player.Player` (seek, play at 1/16x-16x, pause, step);
 - :mod:`replay.live`: replay sessions whose audience watches one moment together;
@@ -9,7 +9,7 @@
 - :mod:`replay.cli`: ``lattice record``, ``lattice replay``, ``lattice obfuscate``.
 """
 
-from replay.format import Damage, Recording, RecordingError
+from replay.format import Damage, Recording, RecordingError, RecordingLimits
 from replay.player import Player, verify
 from replay.recorder import Recorder, export_data_dir, export_store, record_live
 
@@ -19,6 +19,7 @@ __all__ = [
     "Recorder",
     "Recording",
     "RecordingError",
+    "RecordingLimits",
     "export_data_dir",
     "export_store",
     "record_live",

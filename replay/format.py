@@ -12,10 +12,13 @@ exactly as the server logged and broadcast them), ``X`` index (last: op timestam
 offsets, so a reader finds its way without decoding a single op).
 
 A reader (:meth:`Recording.from_bytes`) checks every frame's checksum. At the first problem
-(truncation, a bad checksum, a frame out of place, no index) it stops: everything before that
-point plays, and :attr:`Recording.damage` says where reading stopped and why. Only a file whose
-beginning is unusable (prelude, header, or the start keyframe of a recording that does not start
-at seq 0) raises :class:`RecordingError`. All of this accepts untrusted input.
+(truncation, a bad checksum, a frame out of place or over its size limit, no index) it stops:
+everything before that point plays, and :attr:`Recording.damage` says where reading stopped and
+why. Only a file whose beginning is unusable (prelude, header, or the start keyframe of a
+recording that does not start at seq 0) raises :class:`RecordingError`. All of this accepts
+untrusted input: every frame is size-checked before it is unpacked, every msgpack object is
+unpacked within :class:`RecordingLimits`, and a keyframe's scene is inflated to at most
+``scene_bytes`` and unpacked to at most ``scene_objects`` objects.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import struct
 import zlib
 from collections import OrderedDict
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -54,9 +57,6 @@ KIND_NAMES = {
     KIND_INDEX: "index",
 }
 
-# Decompressed keyframe scenes above this are refused (a crafted file must not exhaust memory);
-# 256 nodes with 20,000 edited vertices each stay well below it.
-MAX_SCENE_BYTES = 1 << 30
 KEYFRAME_CACHE = 8  # decoded keyframe scenes kept per recording (Scene values are immutable)
 
 _SHA_RE = re.compile(r"[0-9a-f]{64}\Z")
@@ -68,6 +68,51 @@ class RecordingError(ValueError):
     The message names the byte offset or seq and the reason, e.g. ``byte 8: header frame fails
     its checksum (stored 0x1234abcd, computed 0x0badf00d)``.
     """
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingLimits:
+    """What a reader accepts from a recording (docs/format.md, section 13.2, "Limits").
+
+    Each field bounds the memory one part of an untrusted file can take; the defaults are the
+    format's limits, which writers keep to. A server that reads uploads passes lower ones.
+
+    scene_bytes: a keyframe's canonical scene, inflated (8 MiB: about 250,000 edited control
+        vertices). The compressed scene may be at most this plus zlib's worst-case overhead.
+    scene_objects: msgpack objects in that scene, containers and their elements (4,000,000:
+        canonical scenes take 3.5 bytes or more per object). Python holds an object in 72
+        bytes or less, so a scene costs at most about ``72 * scene_objects`` bytes.
+    op_bytes: one op record (1 MiB; protocol frames are at most 256 KiB), of at most
+        ``op_bytes / 2`` msgpack objects.
+    model_bytes: one embedded .lat model (64 MiB, the server's upload limit).
+    header_bytes: the header frame (1 MiB).
+    str_bytes, array_len, map_len: any msgpack string (bytes), array and map in any frame or
+        scene (16 KiB, 2,000,000, 100,000).
+    """
+
+    scene_bytes: int = 8 << 20
+    scene_objects: int = 4_000_000
+    op_bytes: int = 1 << 20
+    model_bytes: int = 64 << 20
+    header_bytes: int = 1 << 20
+    str_bytes: int = 16 << 10
+    array_len: int = 2_000_000
+    map_len: int = 100_000
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"RecordingLimits.{f.name}={value!r} must be an integer >= 1")
+
+    @property
+    def keyframe_bytes(self) -> int:
+        """Largest keyframe frame payload: the compressed scene (zlib's worst case, RFC 1950
+        stored blocks, is 5 bytes per 16 KiB plus 11) and the map around it."""
+        return self.scene_bytes + self.scene_bytes // 1024 + 1024
+
+
+DEFAULT_LIMITS = RecordingLimits()
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,8 +189,56 @@ def _pack(obj: Any) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def _unpack(data: bytes | memoryview) -> Any:
-    return msgpack.unpackb(data, raw=False)
+def _unpack(
+    data: bytes | memoryview,
+    limits: RecordingLimits,
+    *,
+    max_bin: int = 0,
+    max_array: int | None = None,
+    max_map: int | None = None,
+    objects: _ObjectBudget | None = None,
+) -> Any:
+    """msgpack within ``limits`` (and the tighter bounds given); msgpack raises ValueError for
+    a length over a bound (``... exceeds max_array_len(N)``), the budget for too many objects."""
+    return msgpack.unpackb(
+        data,
+        raw=False,
+        max_str_len=limits.str_bytes,
+        max_bin_len=max_bin,
+        max_array_len=limits.array_len if max_array is None else max_array,
+        max_map_len=limits.map_len if max_map is None else max_map,
+        max_ext_len=0,
+        list_hook=objects,
+        object_hook=objects,
+    )
+
+
+def _unpack_op(data: memoryview, limits: RecordingLimits, what: str) -> Any:
+    """An op record: at most ``op_bytes / 2`` objects (ops take 6 bytes or more per object)."""
+    budget = _ObjectBudget(limits.op_bytes // 2, what)
+    return _unpack(data, limits, max_bin=limits.op_bytes, objects=budget)
+
+
+def _why(exc: BaseException) -> str:
+    """An unpacking error as text (msgpack's StackError, nesting too deep, has none)."""
+    return str(exc) or f"{type(exc).__name__} (nested too deep)"
+
+
+class _ObjectBudget:
+    """msgpack list/object hook counting every container and its elements; raises ValueError
+    past ``limit`` (every scalar is an element of some container, so all objects are counted
+    as soon as their container is complete, and each container is at most array_len long)."""
+
+    def __init__(self, limit: int, what: str) -> None:
+        self.left = limit
+        self.limit = limit
+        self.what = what
+
+    def __call__(self, container):
+        self.left -= (2 if isinstance(container, dict) else 1) * len(container) + 1
+        if self.left < 0:
+            raise ValueError(f"{self.what} holds more than {self.limit} msgpack objects")
+        return container
 
 
 class RecordingWriter:
@@ -184,8 +277,14 @@ class RecordingWriter:
         self._models.append([sha256, at])
 
     def keyframe(self, seq: int, ts: float, scene: Scene) -> str:
-        """Write the scene after ``seq``; returns its hash."""
+        """Write the scene after ``seq``; returns its hash. Raises RecordingError for a scene
+        over the format's ``scene_bytes`` (readers would refuse the keyframe)."""
         canonical = encode_scene(scene)
+        if len(canonical) > DEFAULT_LIMITS.scene_bytes:
+            raise RecordingError(
+                f"the scene after seq {seq} is {len(canonical)} bytes; a keyframe holds at most "
+                f"{DEFAULT_LIMITS.scene_bytes} (scene_bytes)"
+            )
         digest = hashlib.sha256(canonical).hexdigest()
         payload = {"seq": seq, "ts": ts, "hash": digest, "scene": zlib.compress(canonical, 6)}
         at = self._write(encode_frame(KIND_KEYFRAME, _pack(payload)))
@@ -238,8 +337,8 @@ def _field(obj: Mapping, name: str, kinds: type | tuple[type, ...], where: str) 
     return value
 
 
-def _parse_header(payload: memoryview) -> Header:
-    obj = _unpack(payload)
+def _parse_header(payload: memoryview, limits: RecordingLimits) -> Header:
+    obj = _unpack(payload, limits)
     if not isinstance(obj, dict):
         raise ValueError(f"header is a {type(obj).__name__}, not a map")
     version = _field(obj, "v", int, "header")
@@ -280,8 +379,8 @@ class _Scan:
     stop: _Stop | None = None
 
 
-def _scan(data: bytes) -> _Scan:
-    """Walk the frames, checking each checksum; stop at the first problem."""
+def _scan(data: bytes, limits: RecordingLimits) -> _Scan:
+    """Walk the frames, checking each checksum and size limit; stop at the first problem."""
     scan = _Scan()
     view = memoryview(data)
     end = len(data)
@@ -291,6 +390,13 @@ def _scan(data: bytes) -> _Scan:
     op_frames = scan.op_frames
     op_ends = scan.op_ends
     ops_allowed = False  # after the header, and after the start keyframe if there is one
+    op_limit = limits.op_bytes
+    size_limits = {
+        KIND_HEADER: ("header_bytes", limits.header_bytes),
+        KIND_OP: ("op_bytes", limits.op_bytes),
+        KIND_KEYFRAME: ("scene_bytes", limits.keyframe_bytes),
+        KIND_MODEL: ("model_bytes", limits.model_bytes + 1024),
+    }
     try:
         while pos < end:
             if end - pos < FRAME.size:
@@ -300,30 +406,42 @@ def _scan(data: bytes) -> _Scan:
             stop = start + length
             if stop > end or crc32(view[start:stop], crc32(view[pos : pos + 5])) != stored:
                 raise _Stop(pos, _frame_fault(view, pos, kind, length, stored))
-            if kind == KIND_OP and ops_allowed:  # the hot path: one branch per op
+            if kind == KIND_OP and ops_allowed and length <= op_limit:  # the hot path
                 op_frames.append(pos)
                 op_ends.append(stop)
                 pos = stop
                 continue
             name = KIND_NAMES.get(kind, f"0x{kind:02x}")
+            limit_name, limit = size_limits.get(kind, ("", length))
+            if length > limit:
+                raise _Stop(
+                    pos,
+                    f"{name} frame of {length} bytes is over the {limit}-byte limit ({limit_name})",
+                )
             if scan.header is None:
                 if kind != KIND_HEADER:
                     raise _Stop(pos, f"the first frame is a {name} frame, not the header")
                 try:
-                    scan.header = _parse_header(view[start:stop])
+                    scan.header = _parse_header(view[start:stop], limits)
                 except (ValueError, TypeError, msgpack.UnpackException) as exc:
                     raise _Stop(pos, f"header frame is malformed: {exc}") from None
                 ops_allowed = scan.header.start_seq == 0
             elif kind == KIND_OP:
                 raise _Stop(pos, "op frame before the start keyframe")
             elif kind == KIND_KEYFRAME:
-                scan.keyframes.append(_parse_keyframe(scan, view, pos, start, stop))
+                scan.keyframes.append(_parse_keyframe(scan, view, pos, start, stop, limits))
                 ops_allowed = True
             elif kind == KIND_MODEL:
-                _read_model(scan, view, pos, start, stop)
+                _read_model(scan, view, pos, start, stop, limits)
             elif kind == KIND_INDEX:
-                try:
-                    index = _unpack(view[start:stop])
+                try:  # an index holds no more entries than the frames it describes
+                    index = _unpack(
+                        view[start:stop],
+                        limits,
+                        max_bin=8 * len(op_frames),
+                        max_array=max(len(scan.keyframes), len(scan.model_offsets), 3),
+                        max_map=16,
+                    )
                 except (ValueError, TypeError, msgpack.UnpackException) as exc:
                     raise _Stop(pos, f"index frame is malformed: {exc}") from None
                 scan.index, scan.index_offset = index, pos
@@ -352,9 +470,11 @@ def _frame_fault(view: memoryview, pos: int, kind: int, length: int, stored: int
     return f"{what} fails its checksum (stored 0x{stored:08x}, computed 0x{computed:08x})"
 
 
-def _parse_keyframe(scan: _Scan, view: memoryview, pos: int, start: int, stop: int) -> Keyframe:
+def _parse_keyframe(
+    scan: _Scan, view: memoryview, pos: int, start: int, stop: int, limits: RecordingLimits
+) -> Keyframe:
     try:
-        obj = _unpack(view[start:stop])
+        obj = _unpack(view[start:stop], limits, max_bin=limits.keyframe_bytes, max_map=16)
         if not isinstance(obj, dict):
             raise ValueError("not a map")
         seq = _field(obj, "seq", int, "keyframe")
@@ -372,9 +492,11 @@ def _parse_keyframe(scan: _Scan, view: memoryview, pos: int, start: int, stop: i
     return Keyframe(seq, ts, digest, pos, scene)
 
 
-def _read_model(scan: _Scan, view: memoryview, pos: int, start: int, stop: int) -> None:
+def _read_model(
+    scan: _Scan, view: memoryview, pos: int, start: int, stop: int, limits: RecordingLimits
+) -> None:
     try:
-        obj = _unpack(view[start:stop])
+        obj = _unpack(view[start:stop], limits, max_bin=limits.model_bytes, max_map=16)
         sha = _field(obj, "sha256", str, "model") if isinstance(obj, dict) else None
         lat = obj.get("lat") if isinstance(obj, dict) else None
         if sha is None or not isinstance(lat, bytes):
@@ -435,8 +557,10 @@ class Recording:
         keyframes: list[Keyframe],
         models: dict[str, bytes],
         damage: Damage | None,
+        limits: RecordingLimits = DEFAULT_LIMITS,
     ) -> None:
         self._data = data
+        self.limits = limits
         self._view = memoryview(data)
         self.header = header
         # Arrays, not lists: 200,000 small int objects would slow every GC pass.
@@ -453,14 +577,18 @@ class Recording:
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
-    def read(cls, path: str | Path) -> Recording:
+    def read(cls, path: str | Path, *, limits: RecordingLimits = DEFAULT_LIMITS) -> Recording:
         """Read and check a .lrec file. Raises RecordingError (or OSError) if unusable."""
-        return cls.from_bytes(Path(path).read_bytes())
+        return cls.from_bytes(Path(path).read_bytes(), limits=limits)
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> Recording:
+    def from_bytes(cls, data: bytes, *, limits: RecordingLimits = DEFAULT_LIMITS) -> Recording:
         """Parse a recording (untrusted input). Raises RecordingError if its beginning is
-        unusable; later damage is reported in :attr:`damage` and the rest plays."""
+        unusable; later damage is reported in :attr:`damage` and the rest plays.
+
+        ``limits`` bounds what any part of the file may make the reader allocate, here and
+        later (:meth:`op`, :meth:`keyframe_scene`); a frame over them is damage, a keyframe
+        scene over them raises RecordingError when it is used."""
         if not isinstance(data, bytes | bytearray | memoryview):
             raise RecordingError(f"expected bytes, got {type(data).__name__}")
         data = bytes(data)
@@ -478,7 +606,7 @@ class Recording:
             )
         if flags != 0:
             raise RecordingError(f"byte 6: reserved flags 0x{flags:04x} are set")
-        scan = _scan(data)
+        scan = _scan(data, limits)
         if scan.header is None:
             stop = scan.stop
             assert stop is not None
@@ -496,7 +624,7 @@ class Recording:
         if op_ts is None:
             if stop is None:  # an index that does not describe this file
                 stop = _Stop(scan.index_offset, "the index does not match the frames")
-            op_ts, stop = _timestamps_from_ops(data, scan, stop)
+            op_ts, stop = _timestamps_from_ops(data, scan, stop, limits)
         n = len(op_ts)
         damage = None
         if stop is not None:
@@ -505,7 +633,7 @@ class Recording:
             damage = Damage(stop.offset, stop.reason, n, last, position)
         frames = np.asarray(scan.op_frames[:n], dtype=np.int64)
         ends = np.asarray(scan.op_ends[:n], dtype=np.int64)
-        return cls(data, header, frames, ends, op_ts, scan.keyframes, scan.models, damage)
+        return cls(data, header, frames, ends, op_ts, scan.keyframes, scan.models, damage, limits)
 
     # -- contents -------------------------------------------------------------------------------
     @property
@@ -545,9 +673,11 @@ class Recording:
         start, stop = int(self._op_starts[i]), int(self._op_ends[i])
         expected = self.header.start_seq + 1 + i
         try:
-            record = _unpack(self._view[start:stop])
+            record = _unpack_op(self._view[start:stop], self.limits, f"op seq {expected}")
         except (ValueError, TypeError, msgpack.UnpackException) as exc:
-            raise RecordingError(f"op seq {expected} (byte {start}) is not msgpack: {exc}") from exc
+            raise RecordingError(
+                f"op seq {expected} (byte {start}) is not msgpack within limits: {_why(exc)}"
+            ) from exc
         if not isinstance(record, dict) or record.get("seq") != expected:
             got = record.get("seq") if isinstance(record, dict) else type(record).__name__
             raise RecordingError(f"op at byte {start} has seq {got!r}, expected {expected}")
@@ -560,21 +690,36 @@ class Recording:
             self._scene_cache.move_to_end(keyframe.offset)
             return cached
         where = f"keyframe seq {keyframe.seq} (byte {keyframe.offset})"
-        try:
+        limit = self.limits.scene_bytes
+        try:  # one byte more than allowed tells an oversized scene from one that fits exactly
             inflater = zlib.decompressobj()
-            canonical = inflater.decompress(keyframe.compressed, MAX_SCENE_BYTES)
-            if inflater.unconsumed_tail:
-                raise RecordingError(f"{where}: the scene is over {MAX_SCENE_BYTES} bytes")
-            if not inflater.eof:
-                raise RecordingError(f"{where}: the compressed scene is cut short")
+            canonical = inflater.decompress(keyframe.compressed, limit + 1)
         except zlib.error as exc:
             raise RecordingError(f"{where}: the scene does not decompress: {exc}") from exc
+        if len(canonical) > limit:
+            raise RecordingError(
+                f"{where}: the scene inflates to more than {limit} bytes (scene_bytes)"
+            )
+        if not inflater.eof:
+            raise RecordingError(f"{where}: the compressed scene is cut short")
+        if inflater.unused_data:
+            raise RecordingError(
+                f"{where}: {len(inflater.unused_data)} bytes follow the compressed scene"
+            )
         digest = hashlib.sha256(canonical).hexdigest()
         if digest != keyframe.hash:
             raise RecordingError(f"{where}: the scene hashes to {digest}, not {keyframe.hash}")
+        budget = _ObjectBudget(self.limits.scene_objects, "the scene")
         try:
-            scene = scene_from_wire(_unpack(canonical))
-        except (SceneDecodeError, ValueError, TypeError, msgpack.UnpackException) as exc:
+            wire = _unpack(canonical, self.limits, objects=budget)
+        except (ValueError, TypeError, msgpack.UnpackException) as exc:
+            raise RecordingError(
+                f"{where}: the scene is over a limit or malformed: {_why(exc)}"
+            ) from exc
+        del canonical
+        try:
+            scene = scene_from_wire(wire)
+        except (SceneDecodeError, ValueError, TypeError) as exc:
             raise RecordingError(f"{where}: the scene is malformed: {exc}") from exc
         self.keyframes_decoded += 1
         self._scene_cache[keyframe.offset] = scene
@@ -597,7 +742,7 @@ class Recording:
 
 
 def _timestamps_from_ops(
-    data: bytes, scan: _Scan, stop: _Stop | None
+    data: bytes, scan: _Scan, stop: _Stop | None, limits: RecordingLimits
 ) -> tuple[np.ndarray, _Stop | None]:
     """Op timestamps read from the records themselves (no usable index): each op must be a map
     with the next seq and a non-decreasing finite ts; reading stops at the first that is not."""
@@ -610,9 +755,9 @@ def _timestamps_from_ops(
         start = frame + FRAME.size
         seq += 1
         try:
-            record = _unpack(view[start:stop_at])
+            record = _unpack_op(view[start:stop_at], limits, f"op seq {seq}")
         except (ValueError, TypeError, msgpack.UnpackException) as exc:
-            return _cut(scan, ts, frame, f"op frame is not msgpack: {exc}")
+            return _cut(scan, ts, frame, f"op frame is not msgpack within limits: {_why(exc)}")
         if not isinstance(record, dict) or record.get("seq") != seq:
             got = record.get("seq") if isinstance(record, dict) else type(record).__name__
             return _cut(scan, ts, frame, f"op has seq {got!r}, expected {seq}")

@@ -30,8 +30,8 @@ const KIND_NAMES = {
   [KIND_OP]: "op",
   [KIND_INDEX]: "index",
 };
-/** Decompressed keyframe scenes above this are refused, as in replay/format.py. */
-export const MAX_SCENE_BYTES = 2 ** 30;
+/** Decompressed keyframe scenes above this are refused: scene_bytes of docs/format.md 13.2. */
+export const MAX_SCENE_BYTES = 8 * 2 ** 20;
 const KEYFRAME_CACHE = 8; // inflated, hash-checked keyframe scenes kept per recording
 /** Moving forward by at most this many ops applies them to the current scene (player.py). */
 export const INCREMENTAL_OPS = 2000;
