@@ -10,8 +10,10 @@ memory against the same command on a tiny valid file of the same format.
 from __future__ import annotations
 
 import bz2
+import contextlib
 import gzip
 import json
+import random
 import re
 import struct
 import sys
@@ -437,3 +439,75 @@ def test_inflate_into_fills_exactly_and_refuses_cut_or_extra(tmp_path):
 )  # fmt: skip
 def test_max_volume_bytes_accepts_sizes_with_units(text, value):
     assert byte_size(text) == value
+
+
+# -- every failure is a VolumeError -------------------------------------------------------------
+
+
+def _seed_files(tmp: Path) -> list[tuple[Path, dict]]:
+    data = np.arange(4 * 5 * 6, dtype=np.int16).reshape(4, 5, 6)
+    nib.save(nib.Nifti1Image(data, np.eye(4)), tmp / "a.nii.gz")
+    nib.save(nib.Nifti1Image(data, np.eye(4)), tmp / "a.nii")
+    nrrd = NRRD_HEAD.replace("uchar", "short") + "sizes: 4 5 6\nencoding: gzip\n\n"
+    (tmp / "g.nrrd").write_bytes(nrrd.encode() + gzip.compress(data.tobytes()))
+    meta = META_HEAD.replace("UCHAR", "SHORT") + "DimSize = 4 5 6\nElementDataFile = LOCAL\n"
+    (tmp / "m.mha").write_bytes(meta.encode() + data.tobytes())
+    np.save(tmp / "n.npy", data)
+    files = [(tmp / n, {}) for n in ("a.nii.gz", "a.nii", "g.nrrd", "m.mha")]
+    return [*files, (tmp / "n.npy", {"spacing": (1.0, 1.0, 1.0)})]
+
+
+_HEADER_LINES = [b"sizes: 99999 99999 99999", b"DimSize = -1 5 6", b"encoding: bzip2",
+                 b"data file: ../x", b"line skip: 99", b"byte skip: -1", b"ElementDataFile = x\0",
+                 b"CompressedData = True", b"HeaderSize = -1", b"dimension: x"]  # fmt: skip
+
+
+def _mutate(raw: bytes, rng) -> bytes:
+    b = bytearray(raw)
+    for _ in range(rng.randint(1, 4)):
+        op = rng.random()
+        if op < 0.5:
+            b[rng.randrange(len(b))] = rng.randrange(256)
+        elif op < 0.65:
+            del b[rng.randrange(1, len(b)) :]
+        elif op < 0.8:
+            at = rng.randrange(len(b))
+            b[at:at] = bytes([rng.randrange(256)]) * rng.randint(1, 8)
+        else:
+            lines = bytes(b).split(b"\n")
+            lines[rng.randrange(min(len(lines), 8))] = rng.choice(_HEADER_LINES)
+            b = bytearray(b"\n".join(lines))
+    return bytes(b)
+
+
+def test_mutated_files_fail_with_a_volume_error_only(tmp_path):
+    """Random byte flips, cuts, insertions and hostile header lines in valid files of every
+    format: each read either works or raises VolumeError (what the CLI prints as one line)."""
+    rng = random.Random(18)
+    for path, kwargs in _seed_files(tmp_path):
+        raw = path.read_bytes()
+        bad = tmp_path / ("bad" + "".join(path.suffixes))
+        for _ in range(150):
+            bad.write_bytes(_mutate(raw, rng))
+            with contextlib.suppress(VolumeError):
+                read_volume(bad, max_bytes=1 << 24, **kwargs)
+
+
+@pytest.mark.filterwarnings("ignore:Expected .* VR:UserWarning")  # pydicom, on broken VRs
+def test_mutated_dicom_series_fail_with_a_volume_error_only(tmp_path):
+    """The same for DICOM: pydicom converts element values when they are read, so a flipped byte
+    can surface as NotImplementedError (unknown VR) or BytesLengthException deep in assembly."""
+    rng = random.Random(18)
+    seeds = [
+        p.read_bytes() for p in write_series(tmp_path / "src", np.zeros((6, 5, 4), np.float32))
+    ]
+    for n in range(60):
+        folder = tmp_path / f"w{n}"
+        folder.mkdir()
+        for k, raw in enumerate(seeds):
+            data = bytearray(raw)
+            for _ in range(rng.randint(0, 6)):
+                data[rng.randrange(len(data))] = rng.randrange(256)
+            (folder / f"{k}.dcm").write_bytes(bytes(data))
+        with contextlib.suppress(VolumeError):
+            read_volume(folder, max_bytes=1 << 24, fill_missing=n % 2 == 1)

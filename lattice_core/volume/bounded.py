@@ -71,8 +71,11 @@ def data_file(header: Path, name: str) -> Path:
     it must still be inside that (resolved) folder, so a header cannot make a reader pull in
     ``/etc/passwd`` or ``../../secret`` as samples. Raises VolumeError otherwise.
     """
-    folder = header.parent.resolve()
-    target = (header.parent / name).resolve()
+    try:
+        folder = header.parent.resolve()
+        target = (header.parent / name).resolve()
+    except (OSError, ValueError) as exc:  # a NUL byte, a symlink loop
+        raise VolumeError(f"{header}: data file {name!r} cannot be resolved: {exc}") from exc
     if Path(name).is_absolute() or not target.is_relative_to(folder) or target == folder:
         raise VolumeError(
             f"{header}: data file {name!r} is outside the header's folder {folder} "

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import io
 import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,9 @@ from lattice_core.volume.data import Progress, Volume, VolumeError, report
 _SPACING_RTOL = 0.02
 # Geometry attributes that must agree across the slices of one series.
 _ORIENTATION_ATOL = 1e-4
+# What pydicom raises when a crafted element's value does not convert (unknown VR, bad number).
+_ATTRIBUTE_ERRORS = (NotImplementedError, ValueError, TypeError, AttributeError, KeyError,
+                     IndexError, OverflowError)  # fmt: skip
 #: Most slices one series may span (missing slices included): far beyond any scanner's stack, and
 #: it keeps a single stray position (z = 1e12) from turning into billions of slots.
 MAX_SLICES = 1 << 16
@@ -76,41 +80,59 @@ def read_dicom(
         over ``max_bytes``; undecodable pixel data.
     """
     import pydicom
-    from pydicom.errors import InvalidDicomError
+    from pydicom.config import disable_value_validation
+    from pydicom.errors import BytesLengthException, InvalidDicomError
 
     source = Path(source)
     max_bytes = check_max_bytes(max_bytes)
-    datasets = []
-    skipped = 0
-    held = 0  # bytes of the DICOM files kept for assembly
-    with contextlib.ExitStack() as stack:
-        entries = list(_entries(source, stack, max_bytes))
-        for n, (name, payload) in enumerate(entries):
-            report(progress, "read DICOM", n / max(1, len(entries)))
-            raw = payload()
-            try:
-                ds = pydicom.dcmread(io.BytesIO(raw), force=False)
-            except (InvalidDicomError, EOFError, OSError, ValueError, TypeError, AttributeError):
-                skipped += 1
-                continue
-            if "PixelData" not in ds or "ImagePositionPatient" not in ds:
-                skipped += 1
-                continue
-            held += len(raw)
-            if held > max_bytes:
-                raise VolumeError(
-                    f"{source}: its DICOM images hold more than {format_bytes(max_bytes)} "
-                    "(max_bytes)"
-                )
-            datasets.append((name, ds))
-    if not datasets:
-        raise VolumeError(f"{source}: no DICOM image with ImagePositionPatient found")
+    # Value validation off: pydicom would warn about odd values, and its warnings quote them
+    # (names, UIDs); what this reader needs is checked here, the rest is never read.
+    with disable_value_validation():
+        datasets = []
+        skipped = 0
+        held = 0  # bytes of the DICOM files kept for assembly
+        with contextlib.ExitStack() as stack:
+            entries = list(_entries(source, stack, max_bytes))
+            for n, (name, payload) in enumerate(entries):
+                report(progress, "read DICOM", n / max(1, len(entries)))
+                try:
+                    raw = payload()
+                except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:
+                    raise VolumeError(f"{name}: cannot be read: {exc}") from exc
+                try:
+                    ds = pydicom.dcmread(io.BytesIO(raw), force=False)
+                except (
+                    InvalidDicomError,
+                    BytesLengthException,
+                    EOFError,
+                    OSError,
+                    *_ATTRIBUTE_ERRORS,
+                ):
+                    skipped += 1
+                    continue
+                if "PixelData" not in ds or "ImagePositionPatient" not in ds:
+                    skipped += 1
+                    continue
+                held += len(raw)
+                if held > max_bytes:
+                    raise VolumeError(
+                        f"{source}: its DICOM images hold more than {format_bytes(max_bytes)} "
+                        "(max_bytes)"
+                    )
+                datasets.append((name, ds))
+        if not datasets:
+            raise VolumeError(f"{source}: no DICOM image with ImagePositionPatient found")
 
-    groups: dict[str, list] = {}
-    for name, ds in datasets:
-        groups.setdefault(str(ds.get("SeriesInstanceUID", "")), []).append((name, ds))
-    chosen = _choose_series(source, groups, series)
-    volume = _assemble(source, chosen, fill_missing, skipped, progress, max_bytes)
+        try:
+            groups: dict[str, list] = {}
+            for name, ds in datasets:
+                groups.setdefault(str(ds.get("SeriesInstanceUID", "")), []).append((name, ds))
+            chosen = _choose_series(source, groups, series)
+            volume = _assemble(source, chosen, fill_missing, skipped, progress, max_bytes)
+        except VolumeError:
+            raise
+        except (*_ATTRIBUTE_ERRORS, BytesLengthException) as exc:  # pydicom converts on access
+            raise VolumeError(f"{source}: a DICOM attribute cannot be read: {exc}") from exc
     report(progress, "read DICOM", 1.0)
     return volume
 

@@ -84,7 +84,10 @@ def read_nrrd(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume:
             fields, data_start, list_lines = _parse_header(path, handle)
     except OSError as exc:
         raise VolumeError(f"{path}: cannot read: {exc}") from exc
-    dimension = int(_field(fields, "dimension", path))
+    dimensions = _ints(fields, "dimension", path)
+    if len(dimensions) != 1:
+        raise VolumeError(f"{path}: 'dimension: {fields['dimension']}' is not one integer")
+    dimension = dimensions[0]
     sizes = _ints(fields, "sizes", path)
     if len(sizes) != dimension:
         raise VolumeError(f"{path}: 'sizes' has {len(sizes)} values for dimension {dimension}")

@@ -149,7 +149,11 @@ def read_nifti(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume
     header = image.header
     metadata: dict = {"format": "NIfTI" if "nifti" in type(image).__name__.lower() else "Analyze"}
     if hasattr(header, "get_xyzt_units"):
-        unit = header.get_xyzt_units()[0]
+        try:
+            unit = header.get_xyzt_units()[0]
+        except KeyError as exc:
+            code = int(header["xyzt_units"])
+            raise VolumeError(f"{path}: xyzt_units={code} is not a NIfTI unit code") from exc
         if unit not in _NIFTI_UNITS_MM:
             raise VolumeError(f"{path}: spatial unit {unit!r} is not supported")
         affine[:3, :] *= _NIFTI_UNITS_MM[unit]
@@ -270,8 +274,8 @@ def read_npy(
             read_into(handle, memoryview(flat).cast("B"))
     except VolumeError:
         raise
-    except (OSError, ValueError) as exc:
-        raise VolumeError(f"{path}: cannot read .npy: {exc}") from exc
+    except Exception as exc:  # numpy parses the header dict with ast: ValueError, SyntaxError,
+        raise VolumeError(f"{path}: cannot read .npy: {exc}") from exc  # tokenize.TokenError...
     data = flat.reshape(shape, order="F" if fortran else "C")
     return Volume(data, spacing_affine(spacing), "unknown", {"format": "npy"})
 
