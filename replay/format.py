@@ -79,9 +79,11 @@ class RecordingLimits:
 
     scene_bytes: a keyframe's canonical scene, inflated (8 MiB: about 250,000 edited control
         vertices). The compressed scene may be at most this plus zlib's worst-case overhead.
-    scene_objects: msgpack objects in that scene, containers and their elements (4,000,000:
-        canonical scenes take 3.5 bytes or more per object). Python holds an object in 72
-        bytes or less, so a scene costs at most about ``72 * scene_objects`` bytes.
+    scene_objects: msgpack objects in that scene (4,000,000), counted as each map or array
+        completes: its elements (a map entry is two) plus itself. Canonical scenes count one per
+        2.75 bytes at most (rows of small-index weights), so every scene within
+        ``scene_bytes`` passes; Python holds an object in 72 bytes or less, so a scene costs at
+        most about ``72 * scene_objects`` bytes.
     op_bytes: one op record (1 MiB; protocol frames are at most 256 KiB), of at most
         ``op_bytes / 2`` msgpack objects.
     model_bytes: one embedded .lat model (64 MiB, the server's upload limit).
@@ -214,7 +216,8 @@ def _unpack(
 
 
 def _unpack_op(data: memoryview, limits: RecordingLimits, what: str) -> Any:
-    """An op record: at most ``op_bytes / 2`` objects (ops take 6 bytes or more per object)."""
+    """An op record: at most ``op_bytes / 2`` objects, counted as for scenes (ops count one
+    per 3 bytes at most: 20,000 indices of a lattice edit)."""
     budget = _ObjectBudget(limits.op_bytes // 2, what)
     return _unpack(data, limits, max_bin=limits.op_bytes, objects=budget)
 

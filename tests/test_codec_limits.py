@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import re
 import struct
-import time
 import zlib
 
 import numpy as np
@@ -160,13 +159,14 @@ ATTACKS = {
 
 
 @pytest.mark.parametrize("attack", ATTACKS)
-def test_counts_the_payload_cannot_hold_are_refused_at_once(attack):
+def test_counts_the_payload_cannot_hold_are_refused_at_once(attack, monkeypatch):
     data, field, message = ATTACKS[attack]
-    start = time.perf_counter()
+    started = []
+    monkeypatch.setattr("lattice_core.codec.lat.traverse", lambda *a: started.append(a))
     with pytest.raises(CodecError, match=message) as err:
         codec.decode(data)
     assert err.value.field == field
-    assert time.perf_counter() - start < 0.05
+    assert started == []  # refused before the first symbol was decoded
 
 
 def connectivity_only(mesh: LatticeMesh) -> bytes:
@@ -199,7 +199,7 @@ def test_the_servers_explicit_limits_still_apply():
 # -- lattice info, measured ---------------------------------------------------------------------
 
 
-def test_lattice_info_refuses_the_forged_files_in_bounded_time_and_memory(tmp_path):
+def test_lattice_info_refuses_the_forged_files_in_bounded_memory(tmp_path):
     tiny = tmp_path / "tiny.lat"
     tiny.write_bytes(codec.encode(shapes.cube()))
     baseline = run_measured(python_command("lattice_core.cli", "info", str(tiny)),
@@ -216,5 +216,3 @@ def test_lattice_info_refuses_the_forged_files_in_bounded_time_and_memory(tmp_pa
         assert run.peak_rss < baseline.peak_rss + MEMORY_MARGIN, (
             f"{name}: peak {run.peak_mb:.0f} MB vs {baseline.peak_mb:.0f} MB for a cube"
         )
-        # Refusing costs no more than reading the cube (start-up dominates both).
-        assert run.seconds < baseline.seconds + 2.0

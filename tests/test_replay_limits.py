@@ -288,3 +288,23 @@ def test_trailing_bytes_after_the_compressed_scene_are_refused():
     recording = Recording.from_bytes(PRELUDE.pack(b"LREC", 1, 0) + _header(3) + frame)
     with pytest.raises(RecordingError, match=r"4 bytes follow the compressed scene"):
         recording.keyframe_scene(recording.keyframes[0])
+
+
+def test_the_densest_canonical_scene_fits_scene_objects_when_it_fits_scene_bytes():
+    """Readers and writers agree: a writer checks only scene_bytes, so no canonical scene may
+    count more than one object per 2.75 bytes. The densest parts are rows of small-index weight
+    edits ([index, weight]: 11 bytes, 4 counted) and participants."""
+    from replay.format import _ObjectBudget, _unpack
+    from session.ops import IDENTITY
+    from session.scene import Node, Participant, Scene
+
+    rows = {i: 0.5 for i in range(128)}
+    node = Node("0" * 64, "", IDENTITY, 1.0, True, (1.0, 1.0, 1.0), None, {}, rows, rows)
+    people = {f"p{i}": Participant("", "viewer", False, False) for i in range(10_000)}
+    scene = Scene(nodes={f"n{i}": node for i in range(256)}, participants=people)
+    canonical = encode_scene(scene)
+    budget = _ObjectBudget(10**9, "the scene")
+    _unpack(canonical, DEFAULT_LIMITS, objects=budget)
+    counted = 10**9 - budget.left
+    assert len(canonical) / counted >= 2.75
+    assert DEFAULT_LIMITS.scene_bytes / 2.75 <= DEFAULT_LIMITS.scene_objects
