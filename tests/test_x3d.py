@@ -18,8 +18,8 @@ from lattice_core import LatticeMesh, codec, round_mesh
 from lattice_core.io import MeshFileError
 from lattice_core.x3d import export_lattice, export_surface, import_lattice
 from lattice_testkit import shapes
-from tests.test_codec import SHAPES, assert_same_connectivity, with_weights
 from lattice_testkit.web import WEB, static_server
+from tests.test_codec import SHAPES, assert_same_connectivity, with_weights
 
 ENCODINGS = (".x3d", ".x3dv", ".wrl")
 
