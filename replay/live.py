@@ -104,7 +104,7 @@ async def open_replay(
     recording = await asyncio.to_thread(_check, data)
     digest = hashlib.sha256(data).hexdigest()
     for lat in recording.models.values():  # readable by the replay session's audience
-        await asyncio.to_thread(server.models.put_lat, lat, session)
+        await server.store_lat(lat, session)
     await server.put_blob(REPLAYS_DIR, replay_name(digest), data)
     header = recording.header
     label = header.meta.get("name") or header.session

@@ -31,7 +31,7 @@ async def _post_replay(request: web.Request) -> web.Response:
         finally:
             path.unlink(missing_ok=True)
     try:
-        async with server.decode_slots:
+        async with server.replay_checks:
             info = await open_replay(
                 server,
                 data,

@@ -75,10 +75,15 @@ class JobStatistics:
     refused_busy: int
 
 
-def _child_main(target: str, args: tuple, conn: Any, memory_limit: int | None) -> None:
-    """Entry point of a job's process: run ``module:function(*args, progress=...)``."""
+def limit_memory(memory_limit: int | None) -> None:
+    """Cap this process's address space (a worker's first act); None leaves it as it is."""
     if memory_limit is not None:
         resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
+
+
+def _child_main(target: str, args: tuple, conn: Any, memory_limit: int | None) -> None:
+    """Entry point of a job's process: run ``module:function(*args, progress=...)``."""
+    limit_memory(memory_limit)
     last = 0.0
 
     def progress(stage: str, fraction: float) -> None:

@@ -84,6 +84,27 @@ def private_folder(path: Path) -> Path:
     return path
 
 
+def inspect_lat(
+    data: bytes,
+    max_bytes: int = 64 << 20,
+    max_vertices: int = MAX_MODEL_VERTICES,
+    max_faces: int = MAX_MODEL_FACES,
+) -> ModelEntry:
+    """Decode untrusted .lat bytes within the limits and return their entry (not stored).
+    Blocking and CPU-bound: the server runs it in a worker process. Raises ModelError."""
+    from lattice_core.codec import CodecError, decode
+
+    if not data:
+        raise ModelError("upload is empty")
+    if len(data) > max_bytes:
+        raise ModelError(f"upload is {len(data)} bytes; the limit is {max_bytes}")
+    try:
+        mesh = decode(data, max_vertices=max_vertices, max_faces=max_faces)
+    except CodecError as exc:
+        raise ModelError(f"not a valid .lat file: {exc}") from exc
+    return model_entry(mesh, hashlib.sha256(data).hexdigest(), len(data))
+
+
 class ModelStore:
     """Content-addressed .lat files under ``root``.
 
@@ -108,29 +129,25 @@ class ModelStore:
     def _path(self, sha256: str, suffix: str) -> Path:
         return self.root / sha256[:2] / f"{sha256}{suffix}"
 
-    def put_lat(self, data: bytes, session: str | None = None) -> ModelEntry:
+    def put_lat(
+        self, data: bytes, session: str | None = None, inspected: ModelEntry | None = None
+    ) -> ModelEntry:
         """Validate (decode) and store .lat bytes; returns the entry (existing if already there).
 
         ``session``: the session it is uploaded for (it may read the model from now on); None
-        for models the operator or the server itself adds.
+        for models the operator or the server itself adds. ``inspected``: the entry
+        :func:`inspect_lat` made of these bytes elsewhere (the server decodes uploads in worker
+        processes), so that they are not decoded again here.
 
         Raises ModelError for an empty, oversized or undecodable upload (the codec's message,
         with offset and field, is included).
         """
-        from lattice_core.codec import CodecError, decode
-
-        if not data:
-            raise ModelError("upload is empty")
-        if len(data) > self.max_bytes:
-            raise ModelError(f"upload is {len(data)} bytes; the limit is {self.max_bytes}")
         sha = hashlib.sha256(data).hexdigest()
         known = self.entry(sha)
         if known is None:
-            try:
-                mesh = decode(data, max_vertices=self.max_vertices, max_faces=self.max_faces)
-            except CodecError as exc:
-                raise ModelError(f"not a valid .lat file: {exc}") from exc
-            entry = model_entry(mesh, sha, len(data))
+            entry = inspected or inspect_lat(
+                data, self.max_bytes, self.max_vertices, self.max_faces
+            )
         elif session is None or session in known.sessions:
             return known
         else:

@@ -172,16 +172,14 @@ async def _post_model(request: web.Request) -> web.Response:
         path = await spool_upload(request, limit, server.uploads_dir)
         if fmt == "lat":
             try:
-                async with server.decode_slots:
-                    data = await asyncio.to_thread(path.read_bytes)
-                    entry = await asyncio.to_thread(server.models.put_lat, data, owner)
+                data = await asyncio.to_thread(path.read_bytes)
+                entry = await server.store_lat(data, owner)
             finally:
                 path.unlink(missing_ok=True)
             return web.json_response(model_json(entry), status=201)
 
     async def store(lat: bytes) -> dict:
-        async with server.decode_slots:
-            return model_json(await asyncio.to_thread(server.models.put_lat, lat, owner))
+        return model_json(await server.store_lat(lat, owner))
 
     job = server.jobs.submit(
         session,

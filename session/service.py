@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import logging
+import multiprocessing
 import os
 import secrets
 import socket
 import weakref
 from collections import OrderedDict
 from collections.abc import AsyncIterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,9 +30,9 @@ from lattice_core.atomic import atomic_write, remove_stale_temporaries
 from session.auth import AuthError, Claims, TokenSigner, load_secret
 from session.clock import Clock, MonotonicClock
 from session.connection import Connection
-from session.jobs import Busy, JobRunner
+from session.jobs import Busy, JobRunner, limit_memory
 from session.listener import ConnectionGate, ConnectionLimits
-from session.models import FILE_MODE, ModelStore, private_folder
+from session.models import FILE_MODE, ModelEntry, ModelStore, inspect_lat, private_folder
 from session.ops import read_id
 from session.protocol import CLOSE_GOING_AWAY, Limits, encode_frame
 from session.room import Room, RoomConfig
@@ -65,7 +68,8 @@ class ServerConfig:
         session; more are refused with 429 (``busy``).
     max_jobs / max_jobs_per_session / job_memory: conversion and reconstruction jobs at once,
         and the address space of each job's process (session.jobs).
-    decode_slots: .lat and recording decodes at once (each in a worker thread).
+    decode_slots: .lat decodes at once, each in a worker process of its own (capped at
+        ``job_memory``), and recording checks at once (worker threads).
     socket_send_buffer: SO_SNDBUF requested for every WebSocket connection (Linux doubles it
         and stops autotuning it), so that a slow client holds at most its send queue
         (``limits.send_queue_bytes``) plus this much kernel memory; autotuning would grow it
@@ -159,6 +163,8 @@ class SessionServer:
             memory_limit=config.job_memory,
         )
         self.decode_slots = asyncio.Semaphore(config.decode_slots)
+        self.replay_checks = asyncio.Semaphore(config.decode_slots)
+        self._decode_pool: ProcessPoolExecutor | None = None
         self._uploads: dict[str, int] = {}
         self._model_counts: dict[str, dict] = {}
         self._model_bytes: OrderedDict[str, bytes] = OrderedDict()
@@ -231,6 +237,33 @@ class SessionServer:
             return None
 
     # -- models ---------------------------------------------------------------------------------
+    async def store_lat(self, data: bytes, session: str | None) -> ModelEntry:
+        """Validate and store uploaded .lat bytes: decoded in a worker process (at most
+        ``decode_slots`` at once), so that a stream built to be expensive costs neither the
+        event loop nor this process's memory. Raises ModelError."""
+        entry = await asyncio.to_thread(self.models.entry, hashlib.sha256(data).hexdigest())
+        if entry is None:
+            async with self.decode_slots:
+                entry = await asyncio.get_running_loop().run_in_executor(
+                    self._decoders(),
+                    inspect_lat,
+                    data,
+                    self.models.max_bytes,
+                    self.models.max_vertices,
+                    self.models.max_faces,
+                )
+        return await asyncio.to_thread(self.models.put_lat, data, session, entry)
+
+    def _decoders(self) -> ProcessPoolExecutor:
+        if self._decode_pool is None:
+            self._decode_pool = ProcessPoolExecutor(
+                max_workers=self.config.decode_slots,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=limit_memory,
+                initargs=(self.config.job_memory,),
+            )
+        return self._decode_pool
+
     def model_info(self, sha256: str) -> dict | None:
         """Counts of an uploaded model (memoised: models are immutable)."""
         info = self._model_counts.get(sha256)
@@ -372,6 +405,8 @@ class SessionServer:
         """Stop jobs, flush and snapshot every room, close every connection (GOING_AWAY)."""
         self._closing = True
         await self.jobs.close()
+        if self._decode_pool is not None:
+            self._decode_pool.shutdown(wait=False, cancel_futures=True)
         for room in list(self.rooms.values()):
             await room.close()
         for conn in list(self.connections):

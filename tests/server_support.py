@@ -105,6 +105,15 @@ class AckProbe:
             i += 1
             await asyncio.sleep(self.interval)
 
+    async def warm(self, samples: int = 5, timeout: float = 20.0) -> float:
+        """Wait for ``samples`` acks; returns their median (the latency before an attack)."""
+        deadline = time.monotonic() + timeout
+        while len(self.latencies) < samples:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"only {len(self.latencies)} acks in {timeout} s")
+            await asyncio.sleep(0.02)
+        return self.median()
+
     def reset(self) -> None:
         self.latencies.clear()
 

@@ -215,8 +215,7 @@ async def test_silent_and_half_sent_connections_are_capped_and_timed_out(tmp_pat
     sockets: list[socket.socket] = []
     try:
         async with AckProbe(url, signer.mint("s1", "presenter")) as probe:
-            await asyncio.sleep(0.5)
-            baseline = probe.median()
+            baseline = await probe.warm()
             reset_peak_rss(proc.pid)
             before = current_rss(proc.pid)
             # 150 silent sockets from one address, 120 from another: over the per-address cap
@@ -273,7 +272,7 @@ async def test_uploads_are_streamed_capped_as_they_arrive_and_limited_in_number(
     pid = os.getpid()
     try:
         async with AckProbe(running.url, mint(running, "presenter")) as probe:
-            await asyncio.sleep(0.3)
+            await probe.warm()
             reset_peak_rss(pid)
             before = current_rss(pid)
             probe.reset()
@@ -293,6 +292,7 @@ async def test_uploads_are_streamed_capped_as_they_arrive_and_limited_in_number(
 
             statuses = await asyncio.gather(big(), big())
             grew = peak_rss(pid) - before
+            await probe.warm(1)  # the ack in flight when the uploads ended counts too
             assert all(s in (413, 429) for s in statuses), statuses
             assert 413 in statuses
             assert grew < 48 * MB, grew / MB  # two 64 MB bodies, never held
@@ -573,3 +573,72 @@ async def test_error_frames_of_undecodable_frames_name_the_frame(running, http):
     await raw.send(b"\xc1\xc1")  # not msgpack at all
     error = await raw.recv_type("error")
     assert error["code"] == "malformed" and "frame" in error and error["frame"] is None
+
+
+# -- Medium 5 and 6: decoders that did the work a header claims ----------------------------------
+
+
+@pytest.mark.asyncio
+async def test_lat_uploads_claiming_what_they_cannot_hold_cost_the_server_nothing(
+    running, http, demo_lat
+):
+    from tests.test_codec_limits import forged
+
+    await running.server.create_session("s2")
+    hosts = [mint(running, "host"), mint(running, "host", session="s2")]
+    pid = os.getpid()
+    refused_at_once = forged(100_000, 200_000, total=587)  # the probe's file
+    decodes_till_it_fails = forged(100_000, 100_000, total=587)  # passes the payload floor
+    attack = [(hosts[0], decodes_till_it_fails)] * 2 + [(hosts[1], refused_at_once)] * 2
+    async with AckProbe(running.url, mint(running, "presenter")) as probe:
+        baseline = await probe.warm()
+        reset_peak_rss(pid)
+        before = current_rss(pid)
+        probe.reset()
+        started = time.monotonic()
+        results = await asyncio.gather(
+            *(
+                status_of(http.post(f"{running.url}/api/models", data=d, headers=bearer(h)))
+                for h, d in attack
+            )
+        )
+        elapsed = time.monotonic() - started
+        grew = peak_rss(pid) - before
+        await probe.warm(1)  # the ack in flight when the attack ended counts too
+        during = list(probe.latencies)
+    codes = [(status, body.get("error")) for status, body in results]
+    assert codes == [(400, "bad_model")] * 4, codes
+    assert "would exceed vertex_count" in results[0][1]["message"]
+    assert "cannot hold 100000 vertices" in results[2][1]["message"]
+    assert grew < 120 * MB, grew / MB
+    assert max(during) < max(0.25, 20 * baseline), (baseline, during, elapsed)
+    status, _ = await status_of(
+        http.post(f"{running.url}/api/models", data=demo_lat, headers=bearer(hosts[0]))
+    )
+    assert status == 201  # and the server takes good models as before
+
+
+@pytest.mark.asyncio
+async def test_a_recording_whose_keyframe_inflates_to_gigabytes_is_refused_in_bounded_memory(
+    running, http
+):
+    from tests.test_replay_limits import probe_file
+
+    admin = bearer(running.server.signer.mint("*", "host"))
+    bomb = probe_file()
+    pid = os.getpid()
+    async with AckProbe(running.url, mint(running, "presenter")) as probe:
+        baseline = await probe.warm()
+        reset_peak_rss(pid)
+        before = current_rss(pid)
+        probe.reset()
+        status, body = await status_of(
+            http.post(f"{running.url}/api/replays", data=bomb, headers=admin)
+        )
+        grew = peak_rss(pid) - before
+        await probe.warm(1)
+        during = list(probe.latencies)
+    assert (status, body["error"]) == (400, "bad_recording"), body
+    assert "scene_bytes" in body["message"] or "limit" in body["message"], body
+    assert grew < 64 * MB, grew / MB
+    assert max(during) < max(0.25, 20 * baseline), (baseline, during)
