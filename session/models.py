@@ -21,8 +21,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from lattice_core.atomic import atomic_write, remove_stale_temporaries
 from lattice_core.mesh import LatticeMesh
 
@@ -253,59 +251,48 @@ class RedisModelStore(ModelStore):
         return 0  # one HSET per write: nothing can be half-written
 
 
-#: |coordinate| above which a dense mesh is refused: beyond any anatomy in any unit, and small
-#: enough that the conversion's squared distances stay finite.
-MAX_DENSE_COORD = 1e9
-
-
 def convert_dense(
     path: str | os.PathLike,
     fmt: str,
     tolerance: float | None = None,
     max_faces: int | None = None,
+    best_effort: bool = False,
     *,
     progress: Callable[[str, float], None] | None = None,
 ) -> bytes:
     """Turn a dense triangle mesh file (STL/OBJ/PLY) into the bytes of a .lat file.
 
-    Runs as a job (session.jobs), in a process of its own.
+    Runs as a job (session.jobs), in a process of its own. The file is read as ``lattice
+    convert`` reads it (``lattice_core.dense.read_dense``).
 
     Args:
         path: the uploaded file (untrusted content).
         fmt: one of DENSE_FORMATS.
         tolerance, max_faces: passed to ``lattice_core.convert.convert_with_report`` (relative
             RMS wanted, cap on the lattice's triangle count; its defaults when None).
+        best_effort: keep the closest lattice when the tolerance cannot be reached (else the
+            job fails saying the best it reached and why).
         progress: ``progress(stage, fraction)`` as conversion proceeds.
 
     Raises:
-        ModelError when the file does not parse, has no triangles or coordinates beyond
-        MAX_DENSE_COORD, or conversion rejects it.
+        ModelError when the file does not parse, has no triangles, has coordinates that are not
+        finite or too large, the tolerance is not reached (without ``best_effort``), or the
+        conversion rejects it.
     """
     from lattice_core.convert import convert_with_report
+    from lattice_core.dense import read_dense
+    from lattice_core.errors import LatticeMeshError
 
     if fmt not in DENSE_FORMATS:
         raise ModelError(f"format {fmt!r} is not one of {', '.join(DENSE_FORMATS)}")
-    import trimesh
-
     name = f"the uploaded {fmt.upper()} file"
     try:
-        with open(path, "rb") as handle:
-            loaded = trimesh.load(handle, file_type=fmt, force="mesh", process=True)
-        vertices = np.asarray(loaded.vertices, dtype=np.float64)
-        faces = np.asarray(loaded.faces, dtype=np.int64)
-    except Exception as exc:  # trimesh raises many types for bad files
-        raise ModelError(f"{name} does not parse: {exc}") from exc
-    if len(faces) == 0:
-        raise ModelError(f"{name} holds no triangles")
-    bad = ~np.isfinite(vertices).all(axis=1) | (np.abs(vertices) > MAX_DENSE_COORD).any(axis=1)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ModelError(
-            f"{name}: vertex {i} = {vertices[i].tolist()} is not finite or beyond "
-            f"+-{MAX_DENSE_COORD:g} ({int(bad.sum())} such vertices)"
+        dense = read_dense(path, fmt, name=name)
+        result = convert_with_report(
+            dense.vertices, dense.faces, tolerance, max_faces, progress=progress
         )
-    try:
-        result = convert_with_report(vertices, faces, tolerance, max_faces, progress=progress)
-    except ValueError as exc:  # LatticeMeshError included
-        raise ModelError(f"conversion of {name} failed: {exc}") from exc
+    except (LatticeMeshError, ValueError) as exc:
+        raise ModelError(str(exc)) from exc
+    if not result.report.reached and not best_effort:
+        raise ModelError(f"conversion of {name} missed its bound: {result.report.reason}")
     return result.data

@@ -185,7 +185,7 @@ async def _post_model(request: web.Request) -> web.Response:
         session,
         "convert",
         "session.models:convert_dense",
-        (str(path), fmt, tolerance, max_faces),
+        (str(path), fmt, tolerance, max_faces, request.query.get("best_effort") in ("1", "true")),
         store,
         cleanup=lambda: path.unlink(missing_ok=True),
     )
