@@ -192,7 +192,7 @@ class ClusterRoom(Room):
         node: ClusterNode,
     ) -> ClusterRoom:
         room = cls(session, store, clock, resource, config, node)
-        last = await store.client.xrevrange(room._key("out"), count=1)
+        last: Any = await store.client.xrevrange(room._key("out"), count=1)
         room._out_cursor = last[0][0] if last else b"0-0"
         try:
             room.epoch = await store.acquire(session)
@@ -303,7 +303,7 @@ class ClusterRoom(Room):
                 delay = min(5.0, delay * 2)
 
     async def _send_inbox(self, entry: dict) -> None:
-        fields = {k: v if isinstance(v, bytes) else str(v) for k, v in entry.items()}
+        fields: Any = {k: v if isinstance(v, bytes) else str(v) for k, v in entry.items()}
         fields["n"] = self.node.name
         try:
             await self.redis.client.xadd(self._key("inbox"), fields)
@@ -334,7 +334,7 @@ class ClusterRoom(Room):
         delay = 0.1
         while not self.owner and not self._closing:
             try:
-                reply = await client.xread(
+                reply: Any = await client.xread(
                     {self._key("log"): f"{self.committed}-0", self._key("out"): self._out_cursor},
                     count=1000,
                     block=250,
@@ -370,7 +370,7 @@ class ClusterRoom(Room):
         for record in records:
             op = msgpack.unpackb(record.data, raw=False)
             key = (op.get("by"), op.get("client"), op.get("cseq"))
-            forwarded = self._forwarded.pop(key, None)  # type: ignore[arg-type]
+            forwarded = self._forwarded.pop(key, None)
             if forwarded is not None:
                 conn, cseq, _ = forwarded
                 conn.send_control(encode_frame({"t": "ack", "cseq": cseq, "seq": record.seq}))
@@ -516,7 +516,7 @@ class ClusterRoom(Room):
         delay = 0.1
         while not self._closing and self.failed is None:
             try:
-                reply = await client.xread({self._key("inbox"): cursor}, count=500, block=250)
+                reply: Any = await client.xread({self._key("inbox"): cursor}, count=500, block=250)
                 delay = 0.1
             except asyncio.CancelledError:
                 raise

@@ -19,6 +19,7 @@ import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from lattice_core.mesh import LatticeMesh
 from session.server import SessionServer
@@ -106,7 +107,7 @@ def phantom_parts(
         geometry.skull_center[1],
         geometry.skull_center[2] + 0.5 * sum((geometry.skull_outer[2], geometry.skull_inner[2])),
     )
-    specs = [
+    specs: list[tuple[str, str, dict[str, Any], tuple[float, float, float], float]] = [
         ("skin", "Skin", {"threshold": SKIN_LEVEL}, (0.96, 0.80, 0.69), 0.35),
         ("skull", "Skull", {"threshold": BONE_LEVEL, "seed": crown}, (0.93, 0.91, 0.84), 1.0),
         ("mandible", "Mandible", {"threshold": BONE_LEVEL, "seed": chin}, (0.93, 0.89, 0.80), 1.0),

@@ -247,7 +247,8 @@ class JobRunner:
     def _prune(self) -> None:
         now = self._clock.now()
         finished = sorted(
-            (j for j in self._jobs.values() if j.finished is not None), key=lambda j: j.finished
+            (j for j in self._jobs.values() if j.finished is not None),
+            key=lambda j: j.finished or 0.0,
         )
         excess = len(finished) - self.max_kept
         for i, job in enumerate(finished):

@@ -41,6 +41,7 @@ from session.store import OpLog, SessionInfo, SessionNotFound, open_store
 
 if TYPE_CHECKING:
     from session.cluster import ClusterNode
+    from session.store_redis import RedisOpLog
 
 log = logging.getLogger("lattice.session")
 
@@ -143,6 +144,7 @@ class SessionServer:
         self.uploads_dir = private_folder(self.data_dir / UPLOADS_FOLDER)
         remove_stale_temporaries(self.uploads_dir)
         self.cluster: ClusterNode | None = None
+        self.redis: RedisOpLog  # with a Redis store: the store, as the cluster sees it
         self.durability: str = "acks follow SQLite commits (WAL, synchronous=FULL)"
         if config.store_url is not None:
             self._open_redis(config)
@@ -180,8 +182,9 @@ class SessionServer:
         from session.models import RedisModelStore
         from session.store_redis import RedisOpLog, connect, secret_from_redis, sync_client
 
+        assert config.store_url is not None
         node = config.node or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
-        self.store = RedisOpLog(
+        self.redis = RedisOpLog(
             connect(config.store_url),
             node=node,
             prefix=config.redis_prefix,
@@ -189,6 +192,7 @@ class SessionServer:
             retain=config.redis_retain,
             wait_replicas=config.redis_wait_replicas,
         )
+        self.store = self.redis
         self._redis_sync: redis.Redis = sync_client(config.store_url)
         self.signer = TokenSigner(
             secret_from_redis(self._redis_sync, config.redis_prefix), self.clock
@@ -196,7 +200,7 @@ class SessionServer:
         self.models = RedisModelStore(
             self._redis_sync, config.redis_prefix, max_bytes=config.max_model_bytes
         )
-        self.cluster = ClusterNode(self.store, self.clock)
+        self.cluster = ClusterNode(self.redis, self.clock)
 
     async def start(self) -> None:
         """What needs the event loop: with Redis, check what an ack will mean and join the
@@ -207,7 +211,7 @@ class SessionServer:
         from session.store import StoreError
         from session.store_redis import durability
 
-        report = await durability(self.store.client, self.config.redis_wait_replicas)
+        report = await durability(self.redis.client, self.config.redis_wait_replicas)
         self.durability = report.describe()
         if not report.durable and not self.config.allow_volatile_store:
             raise StoreError(
@@ -221,7 +225,7 @@ class SessionServer:
         """Store content-addressed bytes (recordings) where every process of the server can
         read them: DATA/<kind>/<sha256>, or Redis with a Redis store."""
         if self.cluster is not None:
-            await self.store.client.set(f"{self.config.redis_prefix}:blob:{kind}:{sha256}", data)
+            await self.redis.client.set(f"{self.config.redis_prefix}:blob:{kind}:{sha256}", data)
             return
         folder = private_folder(self.data_dir / kind)
         path = folder / sha256
@@ -230,7 +234,10 @@ class SessionServer:
 
     async def get_blob(self, kind: str, sha256: str) -> bytes | None:
         if self.cluster is not None:
-            return await self.store.client.get(f"{self.config.redis_prefix}:blob:{kind}:{sha256}")
+            value: Any = await self.redis.client.get(
+                f"{self.config.redis_prefix}:blob:{kind}:{sha256}"
+            )
+            return value
         try:
             return await asyncio.to_thread((self.data_dir / kind / sha256).read_bytes)
         except FileNotFoundError:
@@ -381,7 +388,7 @@ class SessionServer:
                     from session.cluster import ClusterRoom
 
                     room = await ClusterRoom.open_in(
-                        session, self.store, self.clock, self.resource, self.config.room,
+                        session, self.redis, self.clock, self.resource, self.config.room,
                         self.cluster,
                     )  # fmt: skip
                 else:

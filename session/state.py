@@ -396,6 +396,11 @@ class SceneDecodeError(ValueError):
     """A wire scene (snapshot) does not have the canonical structure; names the part at fault."""
 
 
+def _triple(values: Any) -> tuple[float, float, float]:
+    x, y, z = map(float, values)
+    return (x, y, z)
+
+
 def _segment(value: Any) -> Segment:
     playing, position, rate, anchor = value
     return Segment(bool(playing), float(position), float(rate), float(anchor))
@@ -424,9 +429,9 @@ def scene_from_wire(wire: Mapping) -> Scene:
                 tuple(map(float, n["transform"])),
                 float(n["opacity"]),
                 bool(n["visible"]),
-                tuple(map(float, n["color"])),
+                _triple(n["color"]),
                 n["parent"],
-                {int(r[0]): tuple(map(float, r[1:4])) for r in n["vertices"]},
+                {int(r[0]): _triple(r[1:4]) for r in n["vertices"]},
                 {int(r[0]): float(r[1]) for r in n["vertex_weights"]},
                 {int(r[0]): float(r[1]) for r in n["edge_weights"]},
             )

@@ -368,8 +368,8 @@ class SqliteOpLog:
             except sqlite3.Error as exc:
                 if db.in_transaction:
                     db.execute("ROLLBACK")
-                error = StoreError(f"SQLite commit failed: {exc}")
-                results = [(job, None, error) for job in writes]
+                failure = StoreError(f"SQLite commit failed: {exc}")
+                results = [(job, None, failure) for job in writes]
             else:
                 n = sum(len(j.args[2]) for j, _, e in results if j.kind == "append" and e is None)
                 self._commits += 1

@@ -24,7 +24,7 @@ from session.fields import (
     read_transform,
     wrong_type,
 )
-from session.optype import CONTENT_ROLES, STAGE_ROLES, OpType, StampContext
+from session.optype import CONTENT_ROLES, STAGE_ROLES, Apply, OpType, Schema, StampContext
 from session.state import (
     ModelInfo,
     Node,
@@ -129,7 +129,7 @@ def _remove(scene: Scene, op: Mapping) -> Scene:
 # -- node properties ----------------------------------------------------------------------------
 
 
-def _property(name: str, reader) -> tuple:
+def _property(name: str, reader) -> tuple[Schema, Apply]:
     """Schema and apply of an op that sets one property of a node."""
 
     def schema(op: Mapping, stamped: bool) -> dict:
@@ -215,10 +215,10 @@ OP_TYPES = (
         server_fields=frozenset({"model_info"}),
     ),
     OpType("node.remove", ("node",), _node_only, _remove, STAGE_ROLES),
-    OpType("node.transform", ("node", "transform"), *_transform, CONTENT_ROLES),
-    OpType("node.opacity", ("node", "opacity"), *_opacity, CONTENT_ROLES),
-    OpType("node.visibility", ("node", "visible"), *_visibility, CONTENT_ROLES),
-    OpType("node.color", ("node", "color"), *_color, CONTENT_ROLES),
+    OpType("node.transform", ("node", "transform"), _transform[0], _transform[1], CONTENT_ROLES),
+    OpType("node.opacity", ("node", "opacity"), _opacity[0], _opacity[1], CONTENT_ROLES),
+    OpType("node.visibility", ("node", "visible"), _visibility[0], _visibility[1], CONTENT_ROLES),
+    OpType("node.color", ("node", "color"), _color[0], _color[1], CONTENT_ROLES),
     OpType("lattice.move", ("node", "indices", "positions"), _move_schema, _move, CONTENT_ROLES),
     OpType(
         "lattice.weights",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 from session.fields import (
     field_of,
@@ -23,7 +24,9 @@ def _pointer(frame: Mapping) -> dict:
 
 
 def _camera(frame: Mapping) -> dict:
-    out = {name: read_point(field_of(frame, name), name) for name in ("eye", "target", "up")}
+    out: dict[str, Any] = {
+        name: read_point(field_of(frame, name), name) for name in ("eye", "target", "up")
+    }
     out["fov"] = read_float(field_of(frame, "fov"), "fov", 1e-3, 179.0)
     return out
 
