@@ -299,3 +299,33 @@ async def test_redis_killed_and_restarted_from_its_aof_loses_no_acked_op(tmp_pat
             await client.close()
         await stop(procs)
         redis.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.asyncio
+async def test_lattice_bots_spread_over_several_processes(tmp_path, redis_url):
+    from clients.bots.config import RunConfig
+    from clients.bots.options import options_for
+    from clients.bots.runner import run
+
+    signer = signer_of(redis_url)
+    procs = await spawn_processes(tmp_path, redis_url, 2)
+    urls = [url for _, url in procs]
+    try:
+        outcome = await run(
+            RunConfig(
+                url=urls[0],
+                also=tuple(urls[1:]),
+                scenario="conference",
+                clients=8,
+                duration=3.0,
+                token=signer.mint("*", "host"),
+                options=options_for("conference"),
+            )
+        )
+        report = outcome.report
+        assert report["passed"], report["failures"]
+        assert report["converged"] is True and report["bots_joined"] == 8
+        assert report["errors"] == 0 and report["gaps"] == 0 and report["duplicates"] == 0
+    finally:
+        await stop(procs)

@@ -219,6 +219,7 @@ class SessionRun:
         self,
         *,
         url: str,
+        also: tuple[str, ...] = (),
         session: str,
         index: int,
         size: int,
@@ -231,6 +232,7 @@ class SessionRun:
         check: bool,
     ) -> None:
         self.url = url
+        self.urls = (url, *also)
         self.session = session
         self.index = index
         self.size = size
@@ -262,9 +264,15 @@ class SessionRun:
         """A bot with a fresh token (not yet connected)."""
         participant = f"b{index:04d}"
         token = await self.minter.token(self.session, role, participant, f"{role} bot {index}")
+        if url is None:  # spread over the processes, each bot falling back on the others
+            k = index % len(self.urls)
+            url, fallback = self.urls[k], self.urls[k + 1 :] + self.urls[:k]
+        else:
+            fallback = ()
         client = SessionClient(
-            url or self.url,
+            url,
             token,
+            fallback_urls=fallback,
             client_id=f"{participant}.{self.rng.getrandbits(32):08x}",
             clock=CLOCK,
             rng=random.Random(self.rng.random()),

@@ -43,7 +43,13 @@ _OPTION_FLAGS = (
 
 def add_bots(parser: argparse.ArgumentParser) -> None:
     """run scripted bot clients against a server (load test)"""
-    parser.add_argument("url", metavar="URL", help="server base URL, e.g. http://127.0.0.1:8765")
+    parser.add_argument(
+        "url",
+        metavar="URL",
+        nargs="+",
+        help="server base URL, e.g. http://127.0.0.1:8765; several processes of one server "
+        "(--store redis://...): bots are spread over them",
+    )
     auth = parser.add_mutually_exclusive_group(required=True)
     auth.add_argument("--data", type=Path, help="the server's data dir (mints tokens locally)")
     auth.add_argument("--token", help="an admin token, or a host token of one session")
@@ -79,7 +85,8 @@ def run_bots(args: argparse.Namespace) -> int:
             },
         )
         config = RunConfig(
-            url=args.url,
+            url=args.url[0],
+            also=tuple(args.url[1:]),
             scenario=args.scenario,
             clients=args.clients,
             duration=args.duration,

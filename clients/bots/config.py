@@ -20,7 +20,10 @@ class RunError(Exception):
 class RunConfig:
     """One bot run.
 
-    url: server base URL (``http://127.0.0.1:8765``).
+    url: server base URL (``http://127.0.0.1:8765``); provisioning, tokens and statistics go
+        there.
+    also: further processes of the same server (docs/deploy.md): bots are spread over
+        ``url`` and these in turn, and each reconnects to the others when its own goes.
     scenario: a name in :data:`SCENARIOS`.
     clients: bots in total, spread over ``sessions`` sessions (the first get one more when
         ``clients`` is not a multiple).
@@ -46,6 +49,11 @@ class RunConfig:
     seed: int = 0
     procs: int = 1
     server_pid: int | None = None
+    also: tuple[str, ...] = ()
+
+    @property
+    def urls(self) -> tuple[str, ...]:
+        return (self.url, *self.also)
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -62,6 +70,7 @@ class RunConfig:
             raise RunError("pass exactly one of data_dir (mint tokens locally) or token")
         if not 1 <= self.procs <= self.sessions:
             raise RunError(f"procs={self.procs} must be in 1..sessions={self.sessions}")
-        parts = urlsplit(self.url)
-        if parts.scheme not in ("http", "https") or parts.hostname is None:
-            raise RunError(f"url={self.url!r} is not an http(s) URL with a host")
+        for url in self.urls:
+            parts = urlsplit(url)
+            if parts.scheme not in ("http", "https") or parts.hostname is None:
+                raise RunError(f"url={url!r} is not an http(s) URL with a host")

@@ -97,6 +97,7 @@ class Part:
         self.runs = [
             SessionRun(
                 url=config.url,
+                also=config.also,
                 session=name,
                 index=index,
                 size=size,
