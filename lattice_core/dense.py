@@ -72,13 +72,13 @@ def read_dense(
         path = Path(source)
         fmt = (path.suffix if fmt is None else fmt).lower().lstrip(".")
         label = name or str(path)
-        data = b""
+        data = None
     if fmt not in DENSE_FORMATS:
         raise LatticeMeshError(
             f"{label}: unknown mesh format {fmt!r}; expected one of {', '.join(DENSE_FORMATS)}"
         )
-    if not data:
-        data = Path(source).read_bytes()  # type: ignore[arg-type]  # OSError names the path
+    if data is None:
+        data = path.read_bytes()  # OSError names the path
     try:
         vertices, faces = _read_vtk(data, fmt) if fmt in _VTK_FORMATS else _read_trimesh(data, fmt)
     except LatticeMeshError:

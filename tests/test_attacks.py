@@ -222,10 +222,10 @@ async def test_silent_and_half_sent_connections_are_capped_and_timed_out(tmp_pat
             # and, together, over the total.
             sockets = [_silent_socket(port, "127.0.0.3") for _ in range(150)]
             sockets += [_silent_socket(port, "127.0.0.4") for _ in range(120)]
-            half = _silent_socket(port, "127.0.0.5")
+            half = socket.create_connection(("127.0.0.1", port), 5, ("127.0.0.5", 0))
             sockets.append(half)
-            await asyncio.sleep(0.2)
-            half.send(b"GET /api/health HTTP/1.1\r\nHost: x\r\n")  # and never the blank line
+            half.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n")  # and never the blank line
+            half.setblocking(False)
             probe.reset()
             refused: set[int] = set()
             for _ in range(40):  # the caps close the excess at once: within a second or two
