@@ -58,3 +58,26 @@ export function clock(t) {
   const m = Math.floor(t / 60);
   return `${m}:${(t - 60 * m).toFixed(1).padStart(4, "0")}`;
 }
+
+/**
+ * Throttle: run at most every `ms` milliseconds, trailing call kept.
+ * @param {number} ms
+ * @param {() => void} fn
+ */
+export function throttle(ms, fn) {
+  let last = 0;
+  let timer = 0;
+  return () => {
+    const wait = last + ms - Date.now();
+    if (wait <= 0) {
+      last = Date.now();
+      fn();
+    } else if (!timer) {
+      timer = window.setTimeout(() => {
+        timer = 0;
+        last = Date.now();
+        fn();
+      }, wait);
+    }
+  };
+}

@@ -1,0 +1,245 @@
+// The conference view's hub: the connection and its scene mirror, the 3D view, and the parts
+// that show them, each in a module of its own (docs/web-client.md):
+//
+//   surfaces.js   models fetched, rounded and tessellated into the view
+//   detail.js     the level of detail (automatic or set by hand) and its controls
+//   overlays.js   pins, pointers and incision lines on the surfaces
+//   ephemeral.js  the ephemeral lane: pointers, drags, the presenter's camera, follow
+//   replay.js     a replay session's recording, shown at the shared transport's position
+//   panels.js     the side panel's sections (panels/*.js)
+//   input.js      the canvas: clicks that pin or draw, the pointer others see
+//   api.js        window.latticeApp
+//
+// The parts reach each other through this object; none of them opens a connection of its own.
+
+import { makeApi } from "./api.js";
+import { Connection } from "./connection.js";
+import { Detail } from "./detail.js";
+import { Ephemeral } from "./ephemeral.js";
+import { userMessage } from "./errors.js";
+import { wireCanvas } from "./input.js";
+import { Overlays } from "./overlays.js";
+import { Panels } from "./panels.js";
+import { Replay } from "./replay.js";
+import { nodeMatrix, playbackPosition, sceneHash, segmentAt, trackDuration } from "./scene.js";
+import { Surfaces } from "./surfaces.js";
+import { $, throttle, toast } from "./ui.js";
+import { Viewer, matrixFromRows } from "./viewer.js";
+
+/**
+ * @typedef {import("./scene.js").Scene} Scene
+ * @typedef {{node: string, patch: number, u: number, v: number}} Anchor  a point picked on a surface
+ */
+
+/** Seconds between the page's checks of its mirror against the server's scene hash. */
+const VERIFY_EVERY_MS = 20_000;
+
+export class App {
+  constructor() {
+    const params = new URLSearchParams(location.hash.slice(1));
+    this.token = params.get("token") ?? new URLSearchParams(location.search).get("token") ?? "";
+    /** One object for every adjustable setting. */
+    this.state = { n: 4, auto: true, tool: "orbit", follow: false, gizmo: /** @type {string | null} */ (null) };
+    this.status = "connecting";
+    /** @type {string | null} node the gizmo edits */
+    this.selected = null;
+    /** @type {Anchor[]} points of the incision being drawn */
+    this.draft = [];
+    /** @type {Replay | null} set when the session's meta names a recording */
+    this.replay = null;
+    /** @type {Promise<void> | null} */
+    this.sessionInfo = null;
+    this.surfaces = new Surfaces(this);
+    this.detail = new Detail(this);
+    this.overlays = new Overlays(this);
+    this.eph = new Ephemeral(this);
+    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+    this.conn = new Connection(`${scheme}//${location.host}/ws`, this.token, {
+      scene: (scene, changed) => this.onScene(scene, changed),
+      eph: (frame) => this.eph.receive(frame),
+      status: (status, detail) => this.onStatus(status, detail),
+      error: (code, message) => toast(userMessage({ code, message })),
+    });
+    // After the socket, so that its handshake (a round trip or two to a remote server, and the
+    // welcome the server then sends) overlaps the WebGL set-up (100-200 ms under software GL).
+    // No socket event reaches the page before this constructor returns.
+    this.viewer = new Viewer($("view"));
+    /** Overlays and panels are due at the next frame (set by requestRefresh). */
+    this.stale = false;
+    this.viewer.onFrame = () => {
+      if (this.stale) {
+        this.stale = false;
+        this.overlays.update();
+        this.panels.update();
+      }
+      this.updateMatrices();
+    };
+    this.viewer.onCamera = throttle(100, () => this.eph.sendCamera());
+    this.viewer.onDrag = () => this.eph.gizmo(false);
+    this.viewer.onDragEnd = () => this.eph.gizmo(true);
+    this.api = makeApi(this);
+    // Divergence check: compare the mirror's hash with the server's now and then.
+    window.setInterval(() => this.verify().catch(() => {}), VERIFY_EVERY_MS);
+    this.panels = new Panels(this);
+    wireCanvas(this);
+    this.viewer.setTessellation(this.state.n);
+    this.detail.showTriangles();
+  }
+
+  get scene() {
+    return this.conn.scene;
+  }
+
+  /** The scene whose nodes are shown: the recording's at the replay position in a replay
+   * session (participants and chat stay those of the live scene), else the live one. */
+  get shown() {
+    return this.replay ? (this.replay.player?.scene ?? null) : this.conn.scene;
+  }
+
+  get role() {
+    return this.conn.welcome?.role ?? null;
+  }
+
+  get me() {
+    return this.conn.welcome?.participant ?? null;
+  }
+
+  /** `Authorization` header of the page's HTTP requests. */
+  get auth() {
+    return { headers: { Authorization: `Bearer ${this.token}` } };
+  }
+
+  /**
+   * Submit an op; failures are shown to the user and passed on to the caller.
+   * @param {any} op
+   */
+  submit(op) {
+    return this.conn.submit(op).catch((err) => {
+      toast(userMessage(err));
+      throw err;
+    });
+  }
+
+  // -- scene mirror -> view --------------------------------------------------------------------
+  /**
+   * @param {Scene} scene
+   * @param {any[] | null} changed
+   */
+  onScene(scene, changed) {
+    for (const record of changed ?? []) this.eph.committed(record);
+    if (!this.replay) this.surfaces.show(scene);
+    this.refreshAll();
+  }
+
+  /** Refresh overlays and panels once at the next frame: surfaces built or moved one after the
+   * other (a replay jump rebuilds several) cost one refresh, not one each. */
+  requestRefresh() {
+    this.stale = true;
+    this.viewer.render();
+  }
+
+  refreshAll() {
+    this.updateMatrices();
+    this.overlays.update();
+    this.panels.update();
+    this.viewer.render();
+  }
+
+  /** Node world matrices: scene transform, tracks at the playback position, drags. */
+  updateMatrices() {
+    const live = this.scene;
+    if (!live) return;
+    this.replay?.sync();
+    const replay = this.replay;
+    const scene = this.shown ?? live;
+    // A replay's recorded tracks animate at the recorded server time (format section 13.3).
+    const t = replay?.player ? replay.player.recording.t0 + replay.position : this.conn.serverTime();
+    const override = this.eph.overrides();
+    for (const [id, view] of this.viewer.nodes) {
+      const node = scene.nodes.get(id);
+      if (!node) continue;
+      matrixFromRows(nodeMatrix(scene, id, t, override), view.group.matrix);
+      view.group.matrixWorldNeedsUpdate = true;
+      view.group.visible = node.visible;
+      const material = /** @type {import("three").MeshStandardMaterial} */ (view.mesh.material);
+      material.color.setRGB(node.color[0], node.color[1], node.color[2]);
+      material.opacity = node.opacity;
+      material.transparent = node.opacity < 1;
+      material.depthWrite = node.opacity >= 1;
+    }
+    const now = this.conn.serverTime();
+    const transport = live.playback;
+    const playing = segmentAt(transport, now)[0] || transport.current[0];
+    // A replay moves while its transport plays, or until a scheduled change takes effect.
+    this.viewer.animate = replay ? playing || now < transport.current[3] : playing && scene.tracks.size > 0;
+    this.panels.frame();
+  }
+
+  /** The timeline shown: position and duration (s), a replay's or the scene's tracks'. */
+  timeline() {
+    const replay = this.replay;
+    const scene = /** @type {Scene} */ (this.shown ?? this.scene);
+    if (replay) return { position: replay.position, duration: replay.duration };
+    return { position: playbackPosition(scene, this.conn.serverTime()), duration: trackDuration(scene) };
+  }
+
+  // -- the session -----------------------------------------------------------------------------
+  /** Read the session's meta once; in a replay session download and read the recording. */
+  loadSession() {
+    const session = this.conn.welcome?.session;
+    if (this.sessionInfo || !session) return;
+    this.sessionInfo = (async () => {
+      const r = await fetch(`/api/sessions/${encodeURIComponent(session)}`, this.auth);
+      if (!r.ok) throw new Error(`session info: HTTP ${r.status}`);
+      const meta = (await r.json()).meta ?? {};
+      if (typeof meta.replay !== "string") return;
+      const replay = new Replay(this, meta);
+      this.replay = replay;
+      this.refreshAll();
+      await replay.load();
+    })();
+    this.sessionInfo.catch((err) => {
+      this.sessionInfo = null; // tried again on the next welcome
+      toast(userMessage(err));
+    });
+  }
+
+  /**
+   * Compare the mirror's scene hash with the server's (GET /api/sessions/{id}) when both are at
+   * the same seq; on a mismatch ask for a fresh snapshot. Resolves true (equal), false
+   * (different: resync requested) or null (not comparable now: the seqs differ).
+   */
+  async verify() {
+    const session = this.conn.welcome?.session;
+    if (!session || !this.scene) return null;
+    const r = await fetch(`/api/sessions/${encodeURIComponent(session)}`, this.auth);
+    if (!r.ok) throw new Error(`session check: HTTP ${r.status}`);
+    const body = await r.json();
+    if (body.seq !== this.conn.seq || !this.scene) return null;
+    const equal = body.hash === sceneHash(this.scene);
+    if (!equal) this.conn.send({ t: "resync" });
+    return equal;
+  }
+
+  /**
+   * @param {string} status
+   * @param {string} detail
+   */
+  onStatus(status, detail) {
+    this.status = status;
+    const badge = $("status");
+    badge.dataset.state = status;
+    badge.textContent = detail ? `${status} ${detail}` : status;
+    if (status === "closed" && detail) toast(userMessage(closeCode(detail)));
+    if (status === "live") this.loadSession();
+  }
+}
+
+/**
+ * The error code of a final close ("4003: kicked" -> forbidden...).
+ * @param {string} detail
+ */
+function closeCode(detail) {
+  const code = Number.parseInt(detail, 10);
+  return { 4001: "bad_token", 4003: "kicked", 4004: "no_session" }[code] ?? detail;
+}
