@@ -8,7 +8,7 @@ import { dirname, join } from "node:path";
 import { test } from "node:test";
 import { fileURLToPath } from "node:url";
 
-import { CodecError, decodeLattice } from "../src/lattice/decode.js";
+import { CodecError, decodeLattice } from "../src/lattice/codec/index.js";
 import { checkLat } from "./golden-check.js";
 
 const here = dirname(fileURLToPath(import.meta.url));

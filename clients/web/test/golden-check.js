@@ -2,10 +2,10 @@
 // core (tests/web_support.py). DOM-free: Node's test runner and the Chromium test page both
 // call `checkModel` with their own way of loading the binary arrays.
 
-import { decodeLattice } from "../src/lattice/decode.js";
+import { decodeLattice } from "../src/lattice/codec/index.js";
 import { createLatticeMesh } from "../src/lattice/mesh.js";
 import { multiplyPoints } from "../src/lattice/sparse.js";
-import { LatticeSurface } from "../src/lattice/tessellate.js";
+import { LatticeSurface } from "../src/lattice/surface.js";
 
 /** Tolerance relative to the bounding-box diagonal (positions; normals are unit vectors). */
 export const TOLERANCE = 1e-6;

@@ -8,7 +8,7 @@ import { test } from "node:test";
 import { createLatticeMesh, edgeIndex, withVertices } from "../src/lattice/mesh.js";
 import { buildStencil } from "../src/lattice/rounding.js";
 import { CooBuilder, multiply, multiplyPoints, selectRows, vstack } from "../src/lattice/sparse.js";
-import { LatticeSurface } from "../src/lattice/tessellate.js";
+import { LatticeSurface } from "../src/lattice/surface.js";
 import { LatticeMeshError, buildTopology } from "../src/lattice/topology.js";
 
 /** @param {number[][]} faces */

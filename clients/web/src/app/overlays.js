@@ -4,7 +4,7 @@
 
 /**
  * @typedef {import("./conference.js").App} App
- * @typedef {import("../lattice/tessellate.js").LatticeSurface} LatticeSurface
+ * @typedef {import("../lattice/surface.js").LatticeSurface} LatticeSurface
  * @typedef {import("./viewer.js").SurfacePoint} SurfacePoint
  */
 

@@ -2,10 +2,10 @@
 // from the recording in a replay session), decoded, given its rounding stencil, and each node
 // built, rebuilt (its weights changed) or warm-updated (its lattice moved) from it.
 
-import { decodeLattice } from "../lattice/decode.js";
+import { decodeLattice } from "../lattice/codec/index.js";
 import { createLatticeMesh } from "../lattice/mesh.js";
 import { buildStencil } from "../lattice/rounding.js";
-import { LatticeSurface } from "../lattice/tessellate.js";
+import { LatticeSurface } from "../lattice/surface.js";
 import { userMessage } from "./errors.js";
 import { toast } from "./ui.js";
 

@@ -9,7 +9,7 @@ import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { TransformControls } from "three/addons/controls/TransformControls.js";
 
 /**
- * @typedef {import("../lattice/tessellate.js").LatticeSurface} LatticeSurface
+ * @typedef {import("../lattice/surface.js").LatticeSurface} LatticeSurface
  * @typedef {{patch: number, u: number, v: number}} SurfacePoint
  * @typedef {object} NodeView
  * @property {string} id
