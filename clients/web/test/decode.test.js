@@ -1,6 +1,6 @@
-// The .lat decoder against the Python codec: the frozen tests/golden/v1 vectors, plus fresh
-// encodings the test run writes (LATTICE_WEB_GOLDEN/lat/, tests/web_support.py), and the
-// rejection rules of docs/format.md (every strict prefix, an extra byte, a flipped header).
+// The .lat decoder against the Python codec: the frozen tests/golden/v1 streams (and v1/lat,
+// every flag and the surface zoo), and the rejection rules of docs/format.md (every strict
+// prefix, an extra byte, a flipped header).
 
 import assert from "node:assert/strict";
 import { readFile, readdir } from "node:fs/promises";
@@ -13,7 +13,6 @@ import { checkLat } from "./golden-check.js";
 
 const here = dirname(fileURLToPath(import.meta.url));
 const FROZEN = join(here, "..", "..", "..", "tests", "golden", "v1");
-const dir = process.env.LATTICE_WEB_GOLDEN;
 
 /**
  * Pairs (name, bytes, expected decoded JSON) of a folder of NAME.lat + NAME.json.
@@ -34,9 +33,9 @@ test("frozen v1 golden vectors decode exactly", async () => {
   for (const { name, bytes, want } of all) assert.deepEqual(checkLat(bytes, want, name), []);
 });
 
-test("fresh encodings of this run decode exactly", { skip: !dir && "LATTICE_WEB_GOLDEN not set" }, async () => {
-  const all = await cases(join(/** @type {string} */ (dir), "lat"));
-  assert.ok(all.length > 0);
+test("frozen v1 streams with every flag and of the surface zoo decode exactly", async () => {
+  const all = await cases(join(FROZEN, "lat"));
+  assert.ok(all.length >= 10, `only ${all.length} golden .lat files in ${FROZEN}/lat`);
   for (const { name, bytes, want } of all) assert.deepEqual(checkLat(bytes, want, name), []);
 });
 

@@ -1,7 +1,9 @@
-// Compare the JavaScript rounding and tessellation with golden vectors written by the Python
-// core (tests/web_support.py). DOM-free: Node's test runner and the Chromium test page both
-// call `checkModel` with their own way of loading the binary arrays.
+// Compare the JavaScript rounding and tessellation with the frozen golden vectors the Python
+// core wrote (tests/golden/v1/surfaces, tests/golden/make_golden.py), and the .lat decoder with
+// the frozen streams. DOM-free: Node's test runner and the Chromium test page both call these,
+// each with its own way of reading (and gunzipping) the files.
 
+import { sha256Hex } from "../src/app/sha256.js";
 import { decodeLattice } from "../src/lattice/codec/index.js";
 import { createLatticeMesh } from "../src/lattice/mesh.js";
 import { multiplyPoints } from "../src/lattice/sparse.js";
@@ -9,11 +11,6 @@ import { LatticeSurface } from "../src/lattice/surface.js";
 
 /** Tolerance relative to the bounding-box diagonal (positions; normals are unit vectors). */
 export const TOLERANCE = 1e-6;
-
-/**
- * @typedef {{file: string, dtype: "f8" | "i4", shape: number[]}} ArraySpec
- * @typedef {(spec: ArraySpec) => Promise<Float64Array | Int32Array>} LoadArray
- */
 
 /**
  * Largest |a - b| over two arrays (Infinity when the lengths differ).
@@ -31,24 +28,19 @@ export function maxDifference(a, b) {
 }
 
 /**
- * Index of the first difference between two integer arrays, -1 when equal.
- * @param {ArrayLike<number>} a
- * @param {ArrayLike<number>} b
+ * sha256 of an index array's int32 little-endian bytes (the manifest's digests).
+ * @param {Int32Array | Uint32Array} array values below 2^31
  */
-export function firstMismatch(a, b) {
-  if (a.length !== b.length) return Math.min(a.length, b.length);
-  for (let k = 0; k < a.length; k++) if (a[k] !== b[k]) return k;
-  return -1;
-}
+const digest = (array) => sha256Hex(new Uint8Array(array.buffer, array.byteOffset, array.byteLength));
 
 /**
- * Check one golden model at every tessellation level; returns a list of failure messages
- * (empty when the port matches) and the worst relative errors seen.
- * @param {any} model one entry of manifest.models
- * @param {LoadArray} load
- * @returns {Promise<{failures: string[], worstPosition: number, worstNormal: number, levels: number}>}
+ * Check one golden model at every frozen tessellation level; returns a list of failure
+ * messages (empty when the port matches) and the worst relative errors seen.
+ * @param {any} model one entry of the surfaces manifest's models
+ * @param {Float32Array} floats the model's float arrays (its NAME.f4.gz, decompressed)
+ * @returns {{failures: string[], worstPosition: number, worstNormal: number, levels: number}}
  */
-export async function checkModel(model, load) {
+export function checkModel(model, floats) {
   const failures = [];
   const input = model.input;
   const mesh = createLatticeMesh({
@@ -83,31 +75,27 @@ export async function checkModel(model, load) {
   for (const level of model.levels) {
     const n = level.n;
     const tri = surface.tessellate(n);
-    const a = level.arrays;
     if (tri.nTriangles !== level.n_triangles) {
       failures.push(where(`n=${n}: ${tri.nTriangles} triangles, expected ${level.n_triangles}`));
     }
-    for (const [name, got] of /** @type {[string, ArrayLike<number>][]} */ ([
+    const counts = [tri.vertices.length / 3, tri.splitVertices.length];
+    if (counts[0] !== level.n_vertices || counts[1] !== level.n_split) {
+      failures.push(where(`n=${n}: ${counts[0]} vertices, ${counts[1]} split, expected ${level.n_vertices}, ${level.n_split}`));
+    }
+    for (const [name, got] of /** @type {[string, Int32Array | Uint32Array][]} */ ([
       ["faces", tri.faces],
       ["split_vertices", tri.splitVertices],
       ["split_faces", tri.splitFaces],
     ])) {
-      const want = await load(a[name]);
-      const k = firstMismatch(got, want);
-      if (k >= 0) {
-        failures.push(
-          where(`n=${n}: ${name} differ at ${k} (${got[k]} vs ${want[k]}; ` +
-            `lengths ${got.length}, ${want.length})`),
-        );
-      }
+      if (digest(got) !== level.sha256[name]) failures.push(where(`n=${n}: ${name} differ (sha256 of ${got.length} indices)`));
     }
     for (const [name, got, relative] of /** @type {[string, Float64Array, boolean][]} */ ([
       ["vertices", tri.vertices, true],
       ["normals", tri.normals, false],
       ["split_normals", tri.splitNormals, false],
     ])) {
-      const want = /** @type {Float64Array} */ (await load(a[name]));
-      const d = maxDifference(got, want) / (relative ? scale : 1);
+      const [offset, count] = level.floats[name];
+      const d = maxDifference(got, floats.subarray(offset, offset + count)) / (relative ? scale : 1);
       if (relative) worstPosition = Math.max(worstPosition, d);
       else worstNormal = Math.max(worstNormal, d);
       if (!(d <= TOLERANCE)) failures.push(where(`n=${n}: ${name} differ by ${d}`));
@@ -117,13 +105,11 @@ export async function checkModel(model, load) {
 }
 
 /**
- * Decode a little-endian golden array from its bytes.
- * @param {ArrayBuffer} buffer
- * @param {ArraySpec} spec
+ * A frozen NAME.f4.gz's bytes, decompressed, as float32 values (copied: a view may be
+ * unaligned).
+ * @param {Uint8Array} bytes decompressed
  */
-export function decodeArray(buffer, spec) {
-  return spec.dtype === "f8" ? new Float64Array(buffer) : new Int32Array(buffer);
-}
+export const floatArray = (bytes) => new Float32Array(new Uint8Array(bytes).buffer);
 
 /**
  * Decode a .lat stream and compare with the Python decoder's values (exact equality).

@@ -1,28 +1,26 @@
-// Golden vectors from the Python core: set LATTICE_WEB_GOLDEN to a folder written by
-// tests/web_support.py (tests/test_web_golden.py does that and runs this file).
+// The rounding and tessellation port against the frozen surface golden vectors the Python core
+// wrote once (tests/golden/v1/surfaces; tests/golden/make_golden.py).
 
 import assert from "node:assert/strict";
 import { readFile } from "node:fs/promises";
-import { join } from "node:path";
+import { dirname, join } from "node:path";
 import { test } from "node:test";
+import { fileURLToPath } from "node:url";
+import { gunzipSync } from "node:zlib";
 
-import { checkModel, decodeArray } from "./golden-check.js";
+import { TOLERANCE, checkModel, floatArray } from "./golden-check.js";
 
-const dir = process.env.LATTICE_WEB_GOLDEN;
+const FOLDER = join(dirname(fileURLToPath(import.meta.url)), "..", "..", "..", "tests", "golden", "v1", "surfaces");
 
-test("surface golden vectors match the Python core", { skip: !dir && "LATTICE_WEB_GOLDEN not set" }, async (t) => {
-  const folder = /** @type {string} */ (dir);
-  const manifest = JSON.parse(await readFile(join(folder, "manifest.json"), "utf8"));
+test("surface golden vectors match the Python core", async (t) => {
+  const manifest = JSON.parse(await readFile(join(FOLDER, "manifest.json"), "utf8"));
   assert.equal(manifest.format, 1);
-  assert.ok(manifest.models.length > 0, "manifest lists no models");
-  /** @param {import("./golden-check.js").ArraySpec} spec */
-  const load = async (spec) => {
-    const bytes = await readFile(join(folder, spec.file));
-    return decodeArray(bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.byteLength), spec);
-  };
+  assert.equal(manifest.tolerance, TOLERANCE);
+  assert.ok(manifest.models.length >= 8, `the manifest lists ${manifest.models.length} models`);
   for (const model of manifest.models) {
     await t.test(model.name, async () => {
-      const result = await checkModel(model, load);
+      const floats = floatArray(gunzipSync(await readFile(join(FOLDER, model.file))));
+      const result = checkModel(model, floats);
       assert.deepEqual(result.failures, []);
       assert.equal(result.levels, model.levels.length);
     });

@@ -1,12 +1,13 @@
 // The scene port against the Python server: the same stamped records give the same canonical
-// hash after every op (LATTICE_WEB_GOLDEN/scene.json, written by tests/web_support.py), and
-// pure checks that need no golden file.
+// hash after every op (the frozen tests/golden/v1/scene/scene.json, written once by
+// tests/golden/make_golden.py), and pure checks that need no golden file.
 
 import assert from "node:assert/strict";
 import { createHash } from "node:crypto";
 import { readFile } from "node:fs/promises";
-import { join } from "node:path";
+import { dirname, join } from "node:path";
 import { test } from "node:test";
+import { fileURLToPath } from "node:url";
 
 import { decode } from "@msgpack/msgpack";
 
@@ -22,13 +23,14 @@ import {
 } from "../src/app/scene.js";
 import { sha256Hex } from "../src/app/sha256.js";
 
-const dir = process.env.LATTICE_WEB_GOLDEN;
+const GOLDEN = join(dirname(fileURLToPath(import.meta.url)), "..", "..", "..", "tests", "golden", "v1", "scene", "scene.json");
 
 /** @param {string} hex */
 const bytes = (hex) => Uint8Array.from(hex.match(/../g) ?? [], (b) => parseInt(b, 16));
 
-test("scene hashes match the server after every op", { skip: !dir && "LATTICE_WEB_GOLDEN not set" }, async () => {
-  const golden = JSON.parse(await readFile(join(/** @type {string} */ (dir), "scene.json"), "utf8"));
+test("scene hashes match the server after every op", async () => {
+  const golden = JSON.parse(await readFile(GOLDEN, "utf8"));
+  assert.ok(golden.steps.length >= 50, `only ${golden.steps.length} records`);
   const scene = emptyScene();
   golden.steps.forEach((/** @type {{record: string, hash: string}} */ step, /** @type {number} */ k) => {
     const record = decode(bytes(step.record));
