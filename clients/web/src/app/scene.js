@@ -131,7 +131,8 @@ function schedule(scene, op, playing, position, rate) {
   }
   const pb = scene.playback;
   const before = segmentAt(pb, at);
-  const here = rawPosition(pb, at);
+  // The timeline position at `at`: clamped to the tracks' end, or wrapped when looping.
+  const here = playbackPosition(scene, at);
   const newest = pb.current;
   /** @type {Segment} */
   const segment = [
