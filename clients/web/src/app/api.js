@@ -32,6 +32,8 @@ export function makeApi(app) {
         triangles: app.viewer.triangleCount(),
         frames: app.viewer.frames,
         shown: [...app.viewer.nodes.keys()],
+        complete: app.complete,
+        completeAt: app.completeAt,
         building: app.surfaces.building,
         nodes: s ? Object.fromEntries([...s.nodes].map(([k, n]) => [k, {
           name: n.name, model: n.model, opacity: n.opacity, visible: n.visible, transform: n.transform,

@@ -19,8 +19,11 @@ import { Ephemeral } from "./ephemeral.js";
 import { userMessage } from "./errors.js";
 import { wireCanvas } from "./input.js";
 import { Overlays } from "./overlays.js";
+import { linkToken, socketUrl } from "./link.js";
 import { Panels } from "./panels.js";
-import { Replay } from "./replay.js";
+import { Permissions } from "./permissions.js";
+import { FIRST_N } from "./prepare.js";
+import { takePreparer } from "./preparer.js";
 import { nodeMatrix, playbackPosition, sceneHash, segmentAt, trackDuration } from "./scene.js";
 import { Surfaces } from "./surfaces.js";
 import { $, throttle, toast } from "./ui.js";
@@ -28,6 +31,7 @@ import { Viewer, matrixFromRows } from "./viewer.js";
 
 /**
  * @typedef {import("./scene.js").Scene} Scene
+ * @typedef {import("./replay.js").Replay} Replay
  * @typedef {{node: string, patch: number, u: number, v: number}} Anchor  a point picked on a surface
  */
 
@@ -35,11 +39,15 @@ import { Viewer, matrixFromRows } from "./viewer.js";
 const VERIFY_EVERY_MS = 20_000;
 
 export class App {
+  /** @type {Permissions} */
+  #permissions = new Permissions();
+  /** @type {object | null} the welcome #permissions come from */
+  #permissionsOf = null;
+
   constructor() {
-    const params = new URLSearchParams(location.hash.slice(1));
-    this.token = params.get("token") ?? new URLSearchParams(location.search).get("token") ?? "";
+    this.token = linkToken();
     /** One object for every adjustable setting. */
-    this.state = { n: 4, auto: true, tool: "orbit", follow: false, gizmo: /** @type {string | null} */ (null) };
+    this.state = { n: FIRST_N, auto: true, tool: "orbit", follow: false, gizmo: /** @type {string | null} */ (null) };
     this.status = "connecting";
     /** @type {string | null} node the gizmo edits */
     this.selected = null;
@@ -49,12 +57,14 @@ export class App {
     this.replay = null;
     /** @type {Promise<void> | null} */
     this.sessionInfo = null;
+    this.preparer = takePreparer();
     this.surfaces = new Surfaces(this);
     this.detail = new Detail(this);
     this.overlays = new Overlays(this);
     this.eph = new Ephemeral(this);
-    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-    this.conn = new Connection(`${scheme}//${location.host}/ws`, this.token, {
+    /** @type {number | null} performance.now() of the first frame that drew every model */
+    this.completeAt = null;
+    this.conn = new Connection(socketUrl(), this.token, {
       scene: (scene, changed) => this.onScene(scene, changed),
       eph: (frame) => this.eph.receive(frame),
       status: (status, detail) => this.onStatus(status, detail),
@@ -74,6 +84,7 @@ export class App {
       }
       this.updateMatrices();
     };
+    this.viewer.onRendered = () => this.rendered();
     this.viewer.onCamera = throttle(100, () => this.eph.sendCamera());
     this.viewer.onDrag = () => this.eph.gizmo(false);
     this.viewer.onDragEnd = () => this.eph.gizmo(true);
@@ -102,6 +113,30 @@ export class App {
 
   get me() {
     return this.conn.welcome?.participant ?? null;
+  }
+
+  /** What each role may do: the latest welcome's table (a fallback before the first). */
+  get permissions() {
+    const welcome = this.conn.welcome;
+    if (welcome && welcome !== this.#permissionsOf) {
+      this.#permissions = new Permissions(welcome.permissions);
+      this.#permissionsOf = welcome;
+    }
+    return this.#permissions;
+  }
+
+  /** Whether every node of the shown scene has its geometry in the view. */
+  get complete() {
+    const scene = this.shown;
+    return scene !== null && this.surfaces.building === 0 && this.viewer.nodes.size === scene.nodes.size;
+  }
+
+  /** A frame was drawn: the first one that shows every model is the page's first complete
+   * frame, and the time to load what only later needs is after it. */
+  rendered() {
+    if (this.completeAt !== null || !this.complete || this.viewer.nodes.size === 0) return;
+    this.completeAt = performance.now();
+    this.viewer.loadGizmo(); // the gizmo's code, for the first drag
   }
 
   /** `Authorization` header of the page's HTTP requests. */
@@ -193,6 +228,8 @@ export class App {
       if (!r.ok) throw new Error(`session info: HTTP ${r.status}`);
       const meta = (await r.json()).meta ?? {};
       if (typeof meta.replay !== "string") return;
+      // The recording's reader is only for replay sessions: a chunk of its own.
+      const { Replay } = await import("./replay.js");
       const replay = new Replay(this, meta);
       this.replay = replay;
       this.refreshAll();

@@ -1,13 +1,17 @@
-// The session connection (docs/protocol.md): hello/welcome, snapshot or resumed tail, ops and
-// acks with exactly-once resends, the ephemeral lane, clock sync and automatic reconnect with
-// full-jitter exponential backoff. It keeps the scene mirror and tells its owner what changed.
+// The session connection (docs/protocol.md): hello/welcome, snapshot or resumed tail, the
+// models sent inline after the first snapshot, ops and acks with exactly-once resends, the
+// ephemeral lane, clock sync and automatic reconnect with full-jitter exponential backoff. It
+// keeps the scene mirror and tells its owner what changed. Its first socket is the one boot.js
+// opened while the page loaded, when there is one.
 
 import { decode, encode } from "@msgpack/msgpack";
 
+import { bootParts, clientId } from "./link.js";
 import { applyOp, sceneFromWire } from "./scene.js";
 
-/** Close codes after which reconnecting cannot help (protocol section 9). */
-const FINAL_CLOSES = new Set([1000, 1009, 4001, 4002, 4003, 4004]);
+/** Close codes after which reconnecting cannot help (protocol section 9), until the welcome
+ * names the server's own (`fatal_close_codes`). */
+const FINAL_CLOSES = [1000, 1009, 4001, 4002, 4003, 4004];
 const BACKOFF_BASE = 0.25;
 const BACKOFF_CAP = 10;
 const MAX_UNACKED = 512;
@@ -21,7 +25,27 @@ const MAX_UNACKED = 512;
  * @property {(frame: any) => void} eph
  * @property {(status: Status, detail: string) => void} status
  * @property {(code: string, message: string) => void} error  errors not tied to an op
+ *
+ * @typedef {import("./link.js").EarlySocket} EarlySocket
  */
+
+/**
+ * The socket boot.js opened for this url and token, once (null if there is none, or if it is
+ * for another link).
+ * @param {string} url
+ * @param {string} token
+ * @returns {EarlySocket | null}
+ */
+function takeEarlySocket(url, token) {
+  const parts = bootParts();
+  const early = parts.socket;
+  parts.socket = null;
+  if (!early || early.url !== url || early.token !== token) {
+    early?.ws.close(1000);
+    return null;
+  }
+  return early;
+}
 
 /** A refused op or a lost connection, with the protocol's error code. */
 export class OpError extends Error {
@@ -46,7 +70,7 @@ export class Connection {
     this.url = url;
     this.token = token;
     this.listener = listener;
-    this.client = `web-${Math.random().toString(36).slice(2, 10)}`;
+    this.client = clientId();
     /** @type {Scene | null} */
     this.scene = null;
     this.epoch = -1;
@@ -65,7 +89,34 @@ export class Connection {
     this.ws = null;
     /** @type {ReturnType<typeof setTimeout> | undefined} */
     this.timer = undefined;
+    /** @type {Set<number>} */
+    this.fatal = new Set(FINAL_CLOSES);
+    /** @type {Map<string, Uint8Array>} models the server sent inline, until they are taken */
+    this.inlined = new Map();
+    /** Settles when the models frame this connection asked for has arrived (or cannot). */
+    this.inlineSettled = Promise.resolve();
+    /** @type {() => void} */
+    this.settleInline = () => {};
     this.open();
+  }
+
+  /**
+   * A model's .lat bytes if the server sent them inline: waits for the models frame when one is
+   * due; null when the model was not among them (fetch it). Each is handed out once.
+   * @param {string} sha
+   * @returns {Promise<Uint8Array | null>}
+   */
+  async inlineModel(sha) {
+    await this.inlineSettled;
+    const data = this.inlined.get(sha) ?? null;
+    this.inlined.delete(sha);
+    return data;
+  }
+
+  /** The next hello asks for the models inline (the first one only: later we have them). */
+  expectInline() {
+    this.settleInline();
+    this.inlineSettled = new Promise((resolve) => (this.settleInline = () => resolve(undefined)));
   }
 
   /** Server time now (s), from the best clock-sync sample. */
@@ -80,18 +131,47 @@ export class Connection {
 
   open() {
     this.listener.status(this.attempt ? "reconnecting" : "connecting", "");
+    const early = this.attempt === 0 && !this.scene ? takeEarlySocket(this.url, this.token) : null;
+    if (early) {
+      this.adopt(early);
+      return;
+    }
     const ws = new WebSocket(this.url);
     ws.binaryType = "arraybuffer";
     this.ws = ws;
+    const inline = !this.scene;
+    if (inline) this.expectInline();
     ws.onopen = () => {
       const resume = this.scene ? [this.epoch, this.seq] : null;
-      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume });
+      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume, inline_models: inline });
     };
+    this.listen(ws);
+  }
+
+  /** @param {WebSocket} ws */
+  listen(ws) {
     ws.onmessage = (event) => {
       if (!(event.data instanceof ArrayBuffer)) return;
       this.receive(decode(new Uint8Array(event.data)));
     };
     ws.onclose = (event) => this.lost(event.code, event.reason);
+  }
+
+  /**
+   * Take over boot.js's socket: its hello (with inline models) is sent or about to be; what it
+   * received so far is handled after the owner's constructor has returned, then the rest as it
+   * comes.
+   * @param {EarlySocket} early
+   */
+  adopt(early) {
+    this.client = early.client;
+    this.ws = early.ws;
+    this.expectInline();
+    queueMicrotask(() => {
+      for (const data of early.messages.splice(0)) this.receive(decode(new Uint8Array(data)));
+      if (early.closed) this.lost(early.closed.code, early.closed.reason);
+      else this.listen(early.ws);
+    });
   }
 
   /** @param {any} frame */
@@ -101,9 +181,12 @@ export class Connection {
 
   /** @param {any} f */
   receive(f) {
+    // The models frame follows the snapshot at once: anything else after it means none comes.
+    if (f.t !== "welcome" && f.t !== "snapshot" && f.t !== "models") this.settleInline();
     switch (f.t) {
       case "welcome":
         this.welcome = f;
+        if (Array.isArray(f.fatal_close_codes)) this.fatal = new Set(f.fatal_close_codes);
         this.head = f.head;
         this.attempt = 0;
         if (f.mode === "snapshot") this.seq = 0;
@@ -118,6 +201,12 @@ export class Connection {
         this.epoch = f.epoch;
         this.seq = f.seq;
         this.listener.scene(this.scene, null);
+        break;
+      case "models":
+        for (const entry of Array.isArray(f.models) ? f.models : []) {
+          if (typeof entry?.sha256 === "string" && entry.data instanceof Uint8Array) this.inlined.set(entry.sha256, entry.data);
+        }
+        this.settleInline();
         break;
       case "ops": {
         if (!this.scene) return;
@@ -204,7 +293,8 @@ export class Connection {
    */
   lost(code, reason) {
     this.ws = null;
-    if (this.closed || FINAL_CLOSES.has(code)) {
+    this.settleInline(); // no models frame on this connection any more: fetch them
+    if (this.closed || this.fatal.has(code)) {
       this.closed = true;
       for (const entry of this.pending.values()) entry.reject(new OpError("closed", reason || `closed (${code})`));
       this.pending.clear();

@@ -2,7 +2,6 @@
 // the presenter's camera followed on request, and this page's own camera and drags streamed.
 // Nothing here is durable; a drag ends in one node.transform op.
 
-import { mayStage } from "./permissions.js";
 import { matmul, nodeMatrix, playbackPosition, sortedEntries, trackPose } from "./scene.js";
 import { $ } from "./ui.js";
 import { matrixFromRows, rowsFromMatrix } from "./viewer.js";
@@ -60,10 +59,10 @@ export class Ephemeral {
       else this.drags.set(`${f.by}|${f.node}`, f.transform);
       app.updateMatrices();
       app.viewer.render();
-    } else if (f.kind === "follow" && mayStage(role)) {
+    } else if (f.kind === "follow" && app.permissions.leads(role)) {
       app.state.follow = f.on;
       $("follow").checked = f.on;
-    } else if (f.kind === "camera" && app.state.follow && mayStage(role)) {
+    } else if (f.kind === "camera" && app.state.follow && app.permissions.leads(role)) {
       const cam = app.viewer.camera;
       this.applyingCamera = true;
       cam.position.fromArray(f.eye);
@@ -77,10 +76,10 @@ export class Ephemeral {
     }
   }
 
-  /** Stream this page's camera (presenters and hosts), unless it is following someone's. */
+  /** Stream this page's camera when it leads the view, unless it is following someone's. */
   sendCamera() {
     const app = this.app;
-    if (this.applyingCamera || !mayStage(app.role)) return;
+    if (this.applyingCamera || !app.permissions.leads(app.role) || !app.permissions.maySend(app.role, "camera")) return;
     const cam = app.viewer.camera;
     app.conn.ephemeral({
       kind: "camera",

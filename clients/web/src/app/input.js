@@ -18,7 +18,7 @@ export function wireCanvas(app) {
   let down = { x: 0, y: 0 };
   canvas.addEventListener("pointerdown", (e) => (down = { x: e.clientX, y: e.clientY }));
   canvas.addEventListener("pointerup", (e) => {
-    if (Math.hypot(e.clientX - down.x, e.clientY - down.y) > CLICK_SLOP || app.viewer.gizmo.dragging) return;
+    if (Math.hypot(e.clientX - down.x, e.clientY - down.y) > CLICK_SLOP || app.viewer.gizmo?.dragging) return;
     click(app, e.clientX, e.clientY);
   });
   const pointer = throttle(POINTER_EVERY_MS, () => {

@@ -2,15 +2,15 @@
 // a section, write panels/NAME.js (a PanelFactory), give it a <section> in index.html and list
 // it in PANELS below. A section redraws in `update` (after the scene or the people changed, at
 // most once per frame) and, if it follows the timeline, in `frame` (with every matrix update:
-// each rendered frame while playback runs). Controls that change content carry the class
-// "edit", those that drive playback or stage the view "stage"; they are enabled by role here.
+// each rendered frame while playback runs). A control that sends an op names it (data-op);
+// it is enabled when the role may send it (the welcome's permissions), and content edits
+// (class "edit") never in a replay session.
 
 import { chatPanel } from "./panels/chat.js";
 import { marksPanel } from "./panels/marks.js";
 import { modelsPanel } from "./panels/models.js";
 import { peoplePanel } from "./panels/people.js";
 import { playbackPanel } from "./panels/playback.js";
-import { mayEdit, mayStage } from "./permissions.js";
 import { $, enableControls } from "./ui.js";
 
 /**
@@ -31,10 +31,16 @@ export class Panels {
     this.panels = PANELS.map((make) => make(app));
   }
 
-  /** Whether this page may edit the shown scene (a replayed scene is never edited: the live
-   * session has no nodes to edit). */
-  get editable() {
-    return mayEdit(this.app.role) && !this.app.replay;
+  /**
+   * Whether this page may send an op from `control` (a replayed scene is never edited: the
+   * live session has no nodes to edit).
+   * @param {string} op
+   * @param {HTMLElement} [control]
+   */
+  may(op, control) {
+    const app = this.app;
+    if (app.replay && control?.classList.contains("edit")) return false;
+    return app.permissions.mayApply(app.role, op);
   }
 
   update() {
@@ -43,9 +49,8 @@ export class Panels {
     for (const panel of this.panels) panel.update?.();
     $("session").textContent = app.replay?.name || (app.conn.welcome?.session ?? "");
     $("me").textContent = app.me ? `${this.nameOf(app.me)} (${app.role})` : "";
-    const edit = this.editable;
-    enableControls(edit, mayStage(app.role));
-    if (!edit && app.viewer.selected) app.viewer.select(null);
+    enableControls((op, control) => this.may(op, control));
+    if (app.viewer.selected && (app.replay || !this.may("node.transform"))) app.viewer.select(null);
   }
 
   frame() {

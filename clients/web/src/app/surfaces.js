@@ -1,8 +1,8 @@
-// The models of the shown scene as surfaces in the view: each model fetched once (or taken
-// from the recording in a replay session), decoded, given its rounding stencil, and each node
-// built, rebuilt (its weights changed) or warm-updated (its lattice moved) from it.
+// The models of the shown scene as surfaces in the view: each model's bytes come once (inline on
+// the socket, fetched, or from the recording in a replay session), the model worker decodes and
+// rounds them (preparer.js), and each node is built, rebuilt (its weights changed) or
+// warm-updated (its lattice moved) from the result.
 
-import { decodeLattice } from "../lattice/codec/index.js";
 import { createLatticeMesh } from "../lattice/mesh.js";
 import { buildStencil } from "../lattice/rounding.js";
 import { LatticeSurface } from "../lattice/surface.js";
@@ -14,7 +14,13 @@ import { toast } from "./ui.js";
  * @typedef {import("./scene.js").Scene} Scene
  * @typedef {import("./scene.js").SceneNode} SceneNode
  * @typedef {import("../lattice/rounding.js").RoundingStencil} RoundingStencil
- * @typedef {{base: ReturnType<typeof createLatticeMesh>, stencil: RoundingStencil}} Model
+ * @typedef {import("./prepare.js").FirstTessellation} FirstTessellation
+ * @typedef {object} Model
+ * @property {import("../lattice/mesh.js").LatticeMesh} base  the model as decoded
+ * @property {RoundingStencil} stencil  of its own weights
+ * @property {FirstTessellation["plan"]} plan  of the first tessellation number
+ * @property {FirstTessellation | null} first  its render arrays, for the first node that shows
+ *   the model unedited (then null)
  * @typedef {{model: string, weights: string, vertices: string, surface: LatticeSurface | null, build: number}} Entry
  */
 
@@ -60,24 +66,40 @@ export class Surfaces {
     for (const id of scene.nodes.keys()) this.ensure(id);
   }
 
-  /** @param {string} sha */
+  /**
+   * A model, decoded, with its rounding stencil and its first tessellation; its bytes must hash
+   * to its name (prepare.js checks).
+   * @param {string} sha
+   */
   load(sha) {
     let model = this.models.get(sha);
     if (!model) {
-      const embedded = this.app.replay?.player?.recording.models.get(sha);
-      model = (embedded ? Promise.resolve(embedded) : fetch(`/api/models/${sha}`, this.app.auth)
-        .then((r) => {
-          if (!r.ok) throw new Error(`model ${sha.slice(0, 8)}: HTTP ${r.status}`);
-          return r.arrayBuffer();
-        }))
-        .then((buffer) => {
-          const base = createLatticeMesh(decodeLattice(new Uint8Array(buffer)));
-          return { base, stencil: buildStencil(base) };
-        });
+      model = this.app.preparer.prepare(sha, () => this.bytes(sha)).then((prepared) => ({
+        base: prepared.decoded,
+        stencil: prepared.stencil,
+        plan: prepared.first.plan,
+        first: prepared.first,
+      }));
       model.catch(() => this.models.delete(sha)); // retry on the next scene change
       this.models.set(sha, model);
     }
     return model;
+  }
+
+  /**
+   * A model's .lat bytes: from the recording in a replay session, else from the models the
+   * server sent inline, else fetched (GET /api/models/{sha}).
+   * @param {string} sha
+   * @returns {Promise<Uint8Array>}
+   */
+  async bytes(sha) {
+    const embedded = this.app.replay?.player?.recording.models.get(sha);
+    if (embedded) return embedded;
+    const inline = await this.app.conn.inlineModel(sha);
+    if (inline) return inline;
+    const r = await fetch(`/api/models/${sha}`, this.app.auth);
+    if (!r.ok) throw new Error(`model ${sha.slice(0, 8)}: HTTP ${r.status}`);
+    return new Uint8Array(await r.arrayBuffer());
   }
 
   /**
@@ -123,9 +145,16 @@ export class Surfaces {
           vertexWeights: withOverrides(model.base.vertexWeights, current.vertexWeights),
           edgeWeights: withOverrides(model.base.edgeWeights, current.edgeWeights),
         });
-        fresh.surface = new LatticeSurface(mesh, custom ? this.stencil(node.model, weights, mesh) : model.stencil);
+        const surface = new LatticeSurface(mesh, custom ? this.stencil(node.model, weights, mesh) : model.stencil);
+        fresh.surface = surface;
         fresh.vertices = keyOf(current.vertices);
-        app.viewer.addNode(id, fresh.surface);
+        /** @type {FirstTessellation | null} */
+        let first = null;
+        if (!custom) {
+          surface.plans.set(model.plan.n, model.plan); // plans depend on the stencil only
+          if (current.vertices.size === 0) [first, model.first] = [model.first, null];
+        }
+        app.viewer.addNode(id, surface, first);
         if (!app.viewer.framed && !app.state.follow) {
           app.updateMatrices();
           app.viewer.frameAll();

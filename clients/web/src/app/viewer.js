@@ -2,11 +2,11 @@
 // with pins, incision lines, others' pointers, an orbit camera and the presenter's gizmo.
 //
 // Renders on demand (and every frame only while playback runs). Every level-of-detail swap and
-// every removal disposes the geometry it replaces, so renderer.info.memory stays flat.
+// every removal disposes the geometry it replaces, so renderer.info.memory stays flat. The
+// gizmo's code is loaded apart (loadGizmo), after the first frame: no first frame needs it.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
-import { TransformControls } from "three/addons/controls/TransformControls.js";
 
 /**
  * @typedef {import("../lattice/surface.js").LatticeSurface} LatticeSurface
@@ -72,15 +72,17 @@ export class Viewer {
       this.render();
       this.onCamera?.();
     });
-    this.gizmo = new TransformControls(this.camera, canvas);
-    this.gizmo.addEventListener("dragging-changed", (e) => {
-      this.orbit.enabled = !e.value;
-      if (!e.value) this.onDragEnd?.();
-    });
-    this.gizmo.addEventListener("objectChange", () => this.onDrag?.());
-    this.gizmo.addEventListener("change", () => this.render());
+    /** @type {import("three/addons/controls/TransformControls.js").TransformControls | null} */
+    this.gizmo = null;
+    /** @type {Promise<void> | null} */
+    this.gizmoLoaded = null;
+    /** @type {string | null} node the gizmo is on (or goes on once loaded) */
+    this.selected = null;
+    /** @type {"translate" | "rotate"} */
+    this.mode = "translate";
+    /** What the gizmo moves: a stand-in for the selected node's world matrix. */
     this.proxy = new THREE.Object3D();
-    this.scene.add(this.proxy, this.gizmo.getHelper());
+    this.scene.add(this.proxy);
     /** @type {Map<string, NodeView>} */
     this.nodes = new Map();
     this.n = 4;
@@ -94,6 +96,8 @@ export class Viewer {
     this.onDrag = undefined;
     /** @type {(() => void) | undefined} */
     this.onDragEnd = undefined;
+    /** @type {(() => void) | undefined} after each frame is drawn */
+    this.onRendered = undefined;
     this.framed = false;
     this.frames = 0;
     const gl = this.renderer.getContext();
@@ -127,6 +131,7 @@ export class Viewer {
       this.onFrame?.();
       this.renderer.render(this.scene, this.camera);
       this.frames += 1;
+      this.onRendered?.();
       if (this.animate) this.render();
     });
   }
@@ -135,15 +140,17 @@ export class Viewer {
    * Show a node's surface (replacing any previous one of that id).
    * @param {string} id
    * @param {LatticeSurface} surface
+   * @param {import("./prepare.js").FirstTessellation | null} [first] render arrays of the
+   *   surface already evaluated (the model worker's), used if they are at the current n
    */
-  addNode(id, surface) {
+  addNode(id, surface, first = null) {
     const shown = this.nodes.get(id);
     if (shown) {
       // Same group and material, new geometry: disposing the material would release its
       // shader program, and compiling it again is slow (seconds under software GL).
       shown.surface = surface;
       shown.diagonal = surface.scale;
-      this.tessellate(shown);
+      this.tessellate(shown, first);
       return shown;
     }
     const group = new THREE.Group();
@@ -158,7 +165,7 @@ export class Viewer {
     /** @type {NodeView} */
     const view = { id, group, mesh, surface, diagonal: s, overlays };
     this.nodes.set(id, view);
-    this.tessellate(view);
+    this.tessellate(view, first);
     return view;
   }
 
@@ -166,7 +173,7 @@ export class Viewer {
   removeNode(id) {
     const view = this.nodes.get(id);
     if (!view) return;
-    if (this.gizmo.object && this.selected === id) this.select(null);
+    if (this.gizmo?.object && this.selected === id) this.select(null);
     view.mesh.geometry.dispose();
     /** @type {THREE.Material} */ (view.mesh.material).dispose();
     this.clearOverlays(view);
@@ -203,13 +210,15 @@ export class Viewer {
   /**
    * Tessellate one node at the current n into a fresh geometry; the old one is disposed.
    * @param {NodeView} view
+   * @param {import("./prepare.js").FirstTessellation | null} [first] its arrays, if evaluated
    */
-  tessellate(view) {
+  tessellate(view, first = null) {
     const plan = view.surface.plan(this.n);
     const geometry = new THREE.BufferGeometry();
-    const positions = new Float32Array(3 * plan.nSplit);
-    const normals = new Float32Array(3 * plan.nSplit);
-    view.surface.evaluateInto(this.n, positions, normals);
+    const ready = first !== null && first.n === this.n && first.positions.length === 3 * plan.nSplit;
+    const positions = ready ? first.positions : new Float32Array(3 * plan.nSplit);
+    const normals = ready ? first.normals : new Float32Array(3 * plan.nSplit);
+    if (!ready) view.surface.evaluateInto(this.n, positions, normals);
     geometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
     geometry.setAttribute("normal", new THREE.BufferAttribute(normals, 3));
     geometry.setIndex(new THREE.BufferAttribute(plan.splitFaces, 1));
@@ -380,16 +389,39 @@ export class Viewer {
    */
   select(id, mode = "translate") {
     this.selected = id;
+    this.mode = mode;
     const view = id === null ? undefined : this.nodes.get(id);
     if (!view) {
-      this.gizmo.detach();
+      this.gizmo?.detach();
       this.render();
       return;
     }
     view.group.matrixWorld.decompose(this.proxy.position, this.proxy.quaternion, this.proxy.scale);
+    if (!this.gizmo) {
+      this.loadGizmo(); // attaches it to the selection once loaded
+      return;
+    }
     this.gizmo.setMode(mode);
     this.gizmo.attach(this.proxy);
     this.render();
+  }
+
+  /** Load the gizmo (once); it then goes on the selected node, if there is one. */
+  loadGizmo() {
+    this.gizmoLoaded ??= import("three/addons/controls/TransformControls.js").then(({ TransformControls }) => {
+      const gizmo = new TransformControls(this.camera, this.canvas);
+      gizmo.addEventListener("dragging-changed", (e) => {
+        this.orbit.enabled = !e.value;
+        if (!e.value) this.onDragEnd?.();
+      });
+      gizmo.addEventListener("objectChange", () => this.onDrag?.());
+      gizmo.addEventListener("change", () => this.render());
+      this.scene.add(gizmo.getHelper());
+      this.gizmo = gizmo;
+      if (this.selected !== null) this.select(this.selected, this.mode);
+    });
+    this.gizmoLoaded.catch(() => (this.gizmoLoaded = null)); // tried again on the next select
+    return this.gizmoLoaded;
   }
 
   /** Frame the camera on everything shown, once, when the first model arrives. */
