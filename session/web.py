@@ -12,7 +12,6 @@ that allows only the server's own origin: no inline script, no other host, no fr
 
 from __future__ import annotations
 
-import mimetypes
 import re
 from pathlib import Path
 
@@ -30,6 +29,9 @@ CONTENT_SECURITY_POLICY = (
 #: The build's file names: NAME-HASH.js or .css, the hash esbuild's (base32 of the content).
 BUILT_FILE = re.compile(r"[A-Za-z0-9_]+-[A-Z0-9]{8}\.(?:js|css)")
 IMMUTABLE = "public, max-age=31536000, immutable"
+#: Set here rather than guessed: FileResponse's guess reads the system's mime.types, and module
+#: scripts need a JavaScript type.
+CONTENT_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html; charset=utf-8"}
 #: JSON bodies shorter than this go as they are: gzip's 18-byte frame and the time outweigh it.
 COMPRESS_MIN_BYTES = 512
 
@@ -64,9 +66,6 @@ def add_web_routes(app: web.Application, root: Path = WEB_ROOT) -> None:
     answer 503 naming the build command; the API keeps working either way. Only names of the
     build's form are served under ``/app/`` (no paths, no other files of the folder).
     """
-    # Module scripts need a JavaScript MIME type whatever /etc/mime.types says.
-    mimetypes.add_type("text/javascript", ".js")
-    mimetypes.add_type("text/css", ".css")
     app.on_response_prepare.append(_security_headers)
     app.middlewares.append(compress_json)
     dist = root / "dist"
@@ -78,7 +77,8 @@ def add_web_routes(app: web.Application, root: Path = WEB_ROOT) -> None:
                 status=503,
                 text="the web client is not built: run `npm ci && npm run build` in clients/web\n",
             )
-        return web.FileResponse(index, headers={"Cache-Control": "no-cache"})
+        headers = {"Cache-Control": "no-cache", "Content-Type": CONTENT_TYPES[".html"]}
+        return web.FileResponse(index, headers=headers)
 
     async def built(request: web.Request) -> web.StreamResponse:
         name = request.match_info["name"]
@@ -86,7 +86,8 @@ def add_web_routes(app: web.Application, root: Path = WEB_ROOT) -> None:
         # Checked here, so that a 404 never goes out marked immutable.
         if not BUILT_FILE.fullmatch(name) or not path.is_file():
             raise web.HTTPNotFound(text=f"{name!r} is not a file of the build\n")
-        return web.FileResponse(path, headers={"Cache-Control": IMMUTABLE})
+        headers = {"Cache-Control": IMMUTABLE, "Content-Type": CONTENT_TYPES[path.suffix]}
+        return web.FileResponse(path, headers=headers)
 
     app.router.add_get("/", page)
     app.router.add_get("/join", page)

@@ -45,3 +45,33 @@ export function bootParts() {
   page.latticeBoot ??= { socket: null, worker: null };
   return page.latticeBoot;
 }
+
+/**
+ * Msgpack of a map with string keys whose values are short strings, small non-negative
+ * integers, booleans or null: all a hello holds.
+ * @param {Record<string, string | number | boolean | null>} map
+ */
+export function encodeSimpleMap(map) {
+  /** @type {number[]} */
+  const out = [];
+  const text = (/** @type {string} */ s) => {
+    const bytes = new TextEncoder().encode(s);
+    if (bytes.length < 32) out.push(0xa0 | bytes.length);
+    else if (bytes.length < 256) out.push(0xd9, bytes.length);
+    else if (bytes.length < 65536) out.push(0xda, bytes.length >> 8, bytes.length & 255);
+    else throw new RangeError(`string of ${bytes.length} bytes`);
+    out.push(...bytes);
+  };
+  const entries = Object.entries(map);
+  if (entries.length > 15) throw new RangeError(`map of ${entries.length} entries`);
+  out.push(0x80 | entries.length);
+  for (const [key, value] of entries) {
+    text(key);
+    if (value === null) out.push(0xc0);
+    else if (typeof value === "boolean") out.push(value ? 0xc3 : 0xc2);
+    else if (typeof value === "number" && Number.isInteger(value) && value >= 0 && value < 128) out.push(value);
+    else if (typeof value === "string") text(value);
+    else throw new RangeError(`${key}=${value} is not encodable here`);
+  }
+  return new Uint8Array(out);
+}

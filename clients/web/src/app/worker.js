@@ -1,6 +1,7 @@
 // The model worker: runs the cold path of every model (prepare.js) off the page's main thread.
 // boot.js starts it with the page and hands it the socket's first frames, so the models sent
 // inline are rounded while the view's bundle is still downloading; the page asks for the others.
+// What it prepares it keeps (modelcache.js): a warm reload takes it from there.
 //
 //   to the worker:   {t: "frame", data: ArrayBuffer}  a socket message (the models frame counts)
 //                    {t: "prepare", sha, bytes}       a model fetched or taken from a recording
@@ -12,7 +13,11 @@
 
 import { decode } from "@msgpack/msgpack";
 
-import { prepareModel } from "./prepare.js";
+import { cached, keep } from "./modelcache.js";
+import { FIRST_N, prepareModel } from "./prepare.js";
+
+/** This build: the worker's content-hashed file name (the cache's entries are per build). */
+const BUILD = self.location.pathname.split("/").pop() ?? "";
 
 /** @type {Set<string>} */
 const started = new Set();
@@ -35,7 +40,7 @@ function want(sha, bytes) {
 }
 
 /** One model per task, so that requests that come meanwhile are seen. */
-function drain() {
+async function drain() {
   const next = queue.shift();
   if (!next) {
     busy = false;
@@ -43,7 +48,10 @@ function drain() {
   }
   const [sha, bytes] = next;
   try {
-    postMessage({ t: "prepared", model: prepareModel(sha, bytes) });
+    const hit = await cached(sha, BUILD, FIRST_N);
+    const model = hit ?? prepareModel(sha, bytes, FIRST_N);
+    postMessage({ t: "prepared", model });
+    if (!hit) await keep(model, BUILD);
   } catch (err) {
     postMessage({ t: "failed", sha, message: err instanceof Error ? err.message : String(err) });
   }
