@@ -27,7 +27,7 @@ import { takePreparer } from "./preparer.js";
 import { nodeMatrix, playbackPosition, sceneHash, segmentAt, trackDuration } from "./scene.js";
 import { Surfaces } from "./surfaces.js";
 import { $, throttle, toast } from "./ui.js";
-import { Viewer, matrixFromRows } from "./viewer.js";
+import { Viewer, matrixFromRows, setOpacity } from "./viewer.js";
 
 /**
  * @typedef {import("./scene.js").Scene} Scene
@@ -198,9 +198,7 @@ export class App {
       view.group.visible = node.visible;
       const material = /** @type {import("three").MeshStandardMaterial} */ (view.mesh.material);
       material.color.setRGB(node.color[0], node.color[1], node.color[2]);
-      material.opacity = node.opacity;
-      material.transparent = node.opacity < 1;
-      material.depthWrite = node.opacity >= 1;
+      setOpacity(material, node.opacity);
     }
     const now = this.conn.serverTime();
     const transport = live.playback;

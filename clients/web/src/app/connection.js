@@ -15,6 +15,9 @@ const FINAL_CLOSES = [1000, 1009, 4001, 4002, 4003, 4004];
 const BACKOFF_BASE = 0.25;
 const BACKOFF_CAP = 10;
 const MAX_UNACKED = 512;
+/** How long after the snapshot the models frame may take before the models are fetched (a
+ * server that ignores `inline_models` sends none; ops may come before it). */
+const INLINE_WAIT_MS = 3000;
 
 /**
  * @typedef {import("./scene.js").Scene} Scene
@@ -168,7 +171,13 @@ export class Connection {
     this.ws = early.ws;
     this.expectInline();
     queueMicrotask(() => {
-      for (const data of early.messages.splice(0)) this.receive(decode(new Uint8Array(data)));
+      for (const data of early.messages.splice(0)) {
+        try {
+          this.receive(decode(new Uint8Array(data)));
+        } catch (err) {
+          reportError(err); // as a throwing onmessage would, without losing the rest
+        }
+      }
       if (early.closed) this.lost(early.closed.code, early.closed.reason);
       else this.listen(early.ws);
     });
@@ -181,8 +190,6 @@ export class Connection {
 
   /** @param {any} f */
   receive(f) {
-    // The models frame follows the snapshot at once: anything else after it means none comes.
-    if (f.t !== "welcome" && f.t !== "snapshot" && f.t !== "models") this.settleInline();
     switch (f.t) {
       case "welcome":
         this.welcome = f;
@@ -197,6 +204,7 @@ export class Connection {
         for (const [cseq, entry] of this.pending) this.send({ t: "op", cseq, op: entry.op });
         break;
       case "snapshot":
+        setTimeout(this.settleInline, INLINE_WAIT_MS);
         this.scene = sceneFromWire(f.scene);
         this.epoch = f.epoch;
         this.seq = f.seq;

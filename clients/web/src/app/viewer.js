@@ -45,6 +45,20 @@ export function rowsFromMatrix(m) {
   return [e[0], e[4], e[8], e[12], e[1], e[5], e[9], e[13], e[2], e[6], e[10], e[14], 0, 0, 0, 1];
 }
 
+/** A node surface's material (one per node; they share their shader program). */
+const nodeMaterial = () => new THREE.MeshStandardMaterial({ roughness: 0.55, side: THREE.DoubleSide });
+
+/**
+ * A node's opacity, and the blending it needs.
+ * @param {THREE.Material} material
+ * @param {number} opacity
+ */
+export function setOpacity(material, opacity) {
+  material.opacity = opacity;
+  material.transparent = opacity < 1;
+  material.depthWrite = opacity >= 1;
+}
+
 /** The largest tessellation number the automatic level of detail picks. */
 const MAX_AUTO_N = 16;
 /** Triangles the automatic level of detail allows on a GPU, and under software rendering. */
@@ -109,8 +123,31 @@ export class Viewer {
     this.pinGeometry = new THREE.SphereGeometry(1, 12, 8);
     /** @type {Map<string, THREE.Material>} */
     this.overlayMaterials = new Map();
+    /** @type {THREE.Material[]} materials of warmUp, kept so that its programs stay cached */
+    this.warmed = [];
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
+    this.warmUp();
+  }
+
+  /**
+   * Compile now the shader programs a first frame draws (surfaces opaque and faded, pins,
+   * lines), so that the GPU compiles them while the page waits for its models, not when the
+   * first frame is drawn (hundreds of ms under software rendering).
+   */
+  warmUp() {
+    const empty = new THREE.BufferGeometry();
+    const group = new THREE.Group();
+    for (const opacity of [1, 0.5]) {
+      const material = nodeMaterial();
+      setOpacity(material, opacity);
+      this.warmed.push(material);
+      group.add(new THREE.Mesh(empty, material));
+    }
+    group.add(new THREE.Mesh(this.pinGeometry, this.overlayMaterial("pin", 0xffffff)));
+    group.add(new THREE.Line(empty, this.overlayMaterial("line", 0xff3b30)));
+    this.renderer.compile(group, this.camera, this.scene);
+    empty.dispose();
   }
 
   resize() {
@@ -155,8 +192,7 @@ export class Viewer {
     }
     const group = new THREE.Group();
     group.matrixAutoUpdate = false;
-    const material = new THREE.MeshStandardMaterial({ roughness: 0.55, side: THREE.DoubleSide });
-    const mesh = new THREE.Mesh(new THREE.BufferGeometry(), material);
+    const mesh = new THREE.Mesh(new THREE.BufferGeometry(), nodeMaterial());
     mesh.userData.node = id;
     const overlays = new THREE.Group();
     group.add(mesh, overlays);
