@@ -293,12 +293,13 @@ async def load_runs(browser, url, ready: str, link, cold: bool, repeat: int) -> 
     return out
 
 
-def summary(runs: list[Delivery]) -> tuple[int, int, float, list[float]]:
+def summary(runs: list[Delivery]) -> tuple[int, int, float, float, list[float]]:
     times = [d.complete_ms for d in runs]
     return (
         int(statistics.median(d.bytes for d in runs)),
         int(statistics.median(d.requests for d in runs)),
         statistics.median(times),
+        statistics.median(d.network_ms for d in runs),
         times,
     )
 
@@ -337,9 +338,13 @@ async def delivery_table(browser, data: Path, anatomy: str, repeat: int, out: Pa
             f" in all; the peer's Draco .glb at n = {FIRST_N} (the view's first frame) "
             f"{glb_bytes} B; median of {repeat} loads"
         )
+        print(
+            "(bytes in ms: the last HTTP response before the first complete frame; the rest is"
+            " what the page computed)"
+        )
         header = (
             f"{'link':<20} {'cache':<5} {'page':<5} {'KB on wire':>10} {'requests':>8} "
-            f"{'all shown (ms)':>14}  loads (ms)"
+            f"{'bytes in (ms)':>13} {'all shown (ms)':>14}  loads (ms)"
         )
         print(header)
         print("-" * len(header))
@@ -351,11 +356,11 @@ async def delivery_table(browser, data: Path, anatomy: str, repeat: int, out: Pa
                     ("peer", peer, PEER_COMPLETE_AT),
                 ):
                     runs = await load_runs(browser, url, ready, (bits, latency), cold, repeat)
-                    nbytes, requests, ms, times = summary(runs)
+                    nbytes, requests, ms, network, times = summary(runs)
                     results[name, cold, label] = (nbytes, requests, ms, runs)
                     print(
                         f"{name:<20} {'cold' if cold else 'warm':<5} {label:<5} "
-                        f"{nbytes / 1000:>10.1f} {requests:>8} {ms:>14.0f}  "
+                        f"{nbytes / 1000:>10.1f} {requests:>8} {network:>13.0f} {ms:>14.0f}  "
                         + ", ".join(f"{t:.0f}" for t in times)
                     )
         print()

@@ -101,13 +101,16 @@ class Delivery:
         target does not see, Resource Timing's ``transferSize``), plus WebSocket handshake
         headers and frames (payload and frame header); requests: that reached the network
         (HTTP requests not served from the browser cache, and WebSocket handshakes);
-        complete_ms: the page's ``ready`` value (ms since its navigation started); by_url:
+        complete_ms: the page's ``ready`` value (ms since its navigation started); network_ms:
+        when the last HTTP response that ended before it ended (Resource Timing, same clock),
+        so complete_ms - network_ms is what the page computed after its bytes were in; by_url:
         bytes per URL path; fetched: the URL paths that reached the network, in order.
     """
 
     bytes: int
     requests: int
     complete_ms: float
+    network_ms: float
     by_url: dict[str, int] = field(default_factory=dict)
     fetched: list[str] = field(default_factory=list)
 
@@ -239,7 +242,10 @@ async def measure_load(
     # what the page's Resource Timing knows of such requests is added (transferSize: body as
     # transferred plus an estimate of the headers; 0 when it came from the cache).
     seen = set(by_url)
-    for name, size in await page.evaluate(_RESOURCES):
+    resources = await page.evaluate(_RESOURCES)
+    ends = [end for _, _, end in resources if end <= complete]
+    network = max([*ends, await page.evaluate(_PAGE_END)])
+    for name, size, _ in resources:
         key = path_of(name)
         if key not in seen and size > 0:
             counts["requests"] += 1
@@ -247,7 +253,12 @@ async def measure_load(
             counts["bytes"] += size
             by_url[key] = by_url.get(key, 0) + size
     await cdp.detach()
-    return Delivery(counts["bytes"], counts["requests"], float(complete), by_url, fetched)
+    return Delivery(
+        counts["bytes"], counts["requests"], float(complete), float(network), by_url, fetched
+    )
 
 
-_RESOURCES = "performance.getEntriesByType('resource').map((e) => [e.name, e.transferSize])"
+_RESOURCES = (
+    "performance.getEntriesByType('resource').map((e) => [e.name, e.transferSize, e.responseEnd])"
+)
+_PAGE_END = "performance.getEntriesByType('navigation')[0]?.responseEnd ?? 0"
