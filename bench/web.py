@@ -408,9 +408,12 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    # "2 Mbit/s" for "2 Mbit/s, 150 ms": each link has one latency (the table says which).
     labels = [
-        f"{name}\n{'cold' if cold else 'warm'}" for name, _, _ in LINKS for cold in (True, False)
+        f"{name.split(',')[0]}\n{'cold' if cold else 'warm'}"
+        for name, _, _ in LINKS
+        for cold in (True, False)
     ]
     x = np.arange(len(labels))
     for ax, index, unit, scale, title in (
