@@ -1,7 +1,8 @@
 # lattice-session developer entry points. Everything runs from .venv/bin; nothing is activated.
-#   make test    venv + editable install (.[test]) + web client build + ruff + pytest
+#   make test    venv + editable install (.[test]) + web client build + lint + pytest (what CI runs)
+#   make test-fast   pytest without the tests marked slow (the edit-test loop; no lint, no web build)
 #   make demo    start the session server with the demo session and print its links
-#   make lint    ruff check + ruff format --check
+#   make lint    ruff check + ruff format --check + mypy (the packages in pyproject's [tool.mypy])
 #   make format  ruff format + ruff check --fix
 #   make bench   run every bench/*.py script
 
@@ -15,10 +16,13 @@ export VTK_DEFAULT_OPENGL_WINDOW ?= vtkEGLRenderWindow
 # uv on PATH, else the one installed into the venv (after the pip fallback below).
 UV = $(shell command -v uv 2>/dev/null || echo $(VENV)/bin/uv)
 
-.PHONY: test demo lint format bench venv install web lock
+.PHONY: test test-fast demo lint format bench venv install web lock
 
 test: install web lint
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+test-fast: install
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 # The main job on its embedded defaults: the session server with the demo session on
 # 127.0.0.1:8765 (data in ./lattice-data); it prints the presenter and viewer links.
@@ -28,6 +32,7 @@ demo: install web
 lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 format: install
 	$(VENV)/bin/ruff format .

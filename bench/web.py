@@ -47,18 +47,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import lattice_core as lc
 from lattice_core import codec
 from lattice_core.demo import demo_model
-from tests import shapes
-from tests.web_support import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
-    COMPLETE_AT,
-    LINKS,
-    PAGE_BUDGET_BYTES,
-    WEB,
-    Delivery,
-    measure_load,
-    static_server,
-)
+from lattice_testkit import shapes
+from lattice_testkit.delivery import COMPLETE_AT, LINKS, PAGE_BUDGET_BYTES, Delivery, measure_load
+from lattice_testkit.web import CHROMIUM, CHROMIUM_ARGS, WEB, static_server
 
 ROOT = Path(__file__).resolve().parents[1]
 LEVELS = (4, 8, 16)
@@ -265,7 +256,7 @@ async def serve_peer(folder: Path):
     await runner.setup()
     site = web.TCPSite(runner, "127.0.0.1", 0)
     await site.start()
-    return f"http://127.0.0.1:{site._server.sockets[0].getsockname()[1]}", runner
+    return f"http://127.0.0.1:{runner.addresses[0][1]}", runner
 
 
 async def load_runs(browser, url, ready: str, link, cold: bool, repeat: int) -> list[Delivery]:

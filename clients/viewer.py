@@ -19,10 +19,12 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from clients.client import SessionClient, edited_mesh
+from clients.client import SessionClient
+from clients.models import edited_mesh
 from session.scene import Scene
 from session.timeline import node_matrix
 
@@ -30,6 +32,7 @@ FRAME_INTERVAL = 1.0 / 30.0
 
 
 def add_view(parser: argparse.ArgumentParser) -> None:
+    """show a live session in a pyvista window"""
     parser.add_argument("url", help="join link (http://HOST:PORT/join#token=...) or server URL")
     parser.add_argument("--token", help="join token, if the URL has none")
     parser.add_argument("--screenshot", metavar="PNG", help="render once offscreen and exit")
@@ -65,7 +68,7 @@ class SceneView:
 
     def __init__(self, plotter) -> None:
         self.plotter = plotter
-        self._nodes: dict[str, tuple[object, object]] = {}  # id -> (TriangleMesh, actor)
+        self._nodes: dict[str, tuple[Any, Any]] = {}  # id -> (TriangleMesh, pyvista actor)
         self._overlay: list = []
         self._overlay_key: tuple | None = None
 
@@ -130,8 +133,8 @@ class SceneView:
         for inc in scene.incisions.values():
             if inc.node not in bases:
                 continue
-            patch, u, v = (np.array(c) for c in zip(*inc.points, strict=True))
-            p, _ = round_mesh(bases[inc.node]).evaluate(patch, u, v)
+            patches, us, vs = (np.array(c) for c in zip(*inc.points, strict=True))
+            p, _ = round_mesh(bases[inc.node]).evaluate(patches, us, vs)
             world = _world(scene, inc.node, p, server_time)
             if inc.closed:
                 world = np.vstack([world, world[:1]])

@@ -20,43 +20,35 @@ from __future__ import annotations
 
 import os
 import re
-import secrets
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
+from lattice_core.errors import LatticeMeshError, MeshFileError
 from lattice_core.mesh import LatticeMesh
-from lattice_core.topology import LatticeMeshError
 
 __all__ = [
     "MESH_EXTENSIONS",
     "TRIANGLE_EXTENSIONS",
     "MeshFileError",
-    "load",
     "read_mesh",
     "write_triangles",
 ]
 
 
-class MeshFileError(LatticeMeshError):
-    """A mesh file cannot be read or written; the message names the file, where and what."""
-
-    def __init__(self, path: str | os.PathLike, message: str, line: int | None = None) -> None:
-        self.path = str(path)
-        self.line = line
-        where = f"{self.path}:{line}" if line is not None else self.path
-        super().__init__(f"{where}: {message}")
-
-
 class TriangleMeshLike(Protocol):
     """Anything with (N, 3) ``vertices`` and (T, 3) ``faces``; ``normals`` (N, 3) is optional."""
 
-    vertices: np.ndarray
-    faces: np.ndarray
+    @property
+    def vertices(self) -> np.ndarray: ...
+
+    @property
+    def faces(self) -> np.ndarray: ...
 
 
 Csr = tuple[np.ndarray, np.ndarray]
@@ -91,36 +83,13 @@ def read_mesh(path: str | os.PathLike, *, fix_orientation: bool = False) -> Latt
         raise MeshFileError(path, str(exc)) from exc
 
 
-def load(path: str | os.PathLike) -> LatticeMesh:
-    """Load a LatticeMesh: ``.lat`` files (weights included) via :mod:`lattice_core.codec`,
-    X3D/VRML (``.x3d``, ``.x3dv``, ``.wrl``, weights included) via :mod:`lattice_core.x3d`,
-    anything else via :func:`read_mesh`.
-
-    Raises:
-        whatever the codec raises for a bad ``.lat`` file, MeshFileError for a bad X3D/VRML
-        file; otherwise as :func:`read_mesh`.
-    """
-    path = Path(path)
-    suffix = path.suffix.lower()
-    # Imported here so the file readers work without the codec and X3D modules (and imports).
-    if suffix == ".lat":
-        from lattice_core import codec
-
-        return codec.decode(path.read_bytes())
-    from lattice_core.x3d import LATTICE_EXTENSIONS, import_lattice
-
-    if suffix in LATTICE_EXTENSIONS:
-        return import_lattice(path)
-    return read_mesh(path)
-
-
 def write_triangles(tri_mesh: TriangleMeshLike, path: str | os.PathLike) -> Path:
     """Write a triangle mesh (e.g. ``surface.tessellate(n)``) to ``path``; returns the path.
 
     Format by extension (:data:`TRIANGLE_EXTENSIONS`): ``.ply`` binary little endian (float32
     positions and normals), ``.obj`` (with ``vn`` when normals are given), ``.stl`` binary
-    (facet normals from the geometry), ``.off``. The file is written to a temporary name and
-    renamed, so a failure never leaves a partial file behind.
+    (facet normals from the geometry), ``.off``. Written with
+    :func:`~lattice_core.atomic.atomic_write`, so a failure never leaves a partial file behind.
 
     Raises:
         MeshFileError for an unknown extension or invalid arrays (shape, NaN, index range);
@@ -132,17 +101,7 @@ def write_triangles(tri_mesh: TriangleMeshLike, path: str | os.PathLike) -> Path
         known = ", ".join(sorted(_WRITERS))
         raise MeshFileError(path, f"cannot write {path.suffix!r} files; expected {known}")
     vertices, faces, normals = _check_triangles(tri_mesh, path)
-    # A fresh name next to the target (same file system, so the rename is atomic); opened with
-    # open() rather than mkstemp so the file gets the usual umask permissions.
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "xb") as fh:
-            writer(fh, vertices, faces, normals)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda fh: writer(fh, vertices, faces, normals))
 
 
 # -- helpers shared by the text readers ---------------------------------------------------------
@@ -228,8 +187,8 @@ def _read_obj(path: Path) -> tuple[np.ndarray, Csr]:
     face_sizes: list[int] = []
     face_lines: list[int] = []
     face_base: list[int] = []  # vertices defined before the face, for negative indices
-    for lineno, raw in enumerate(_read_text(path).splitlines(), 1):
-        parts = _strip_comment(raw).split()
+    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
+        parts = _strip_comment(line).split()
         if not parts:
             continue
         key = parts[0]
@@ -420,11 +379,10 @@ def _read_ply_header(path: Path, data: bytes) -> tuple[str | None, list[_PlyElem
             if not elements:
                 raise MeshFileError(path, "property before any element", lineno)
             if len(parts) == 5 and parts[1] == "list":
-                prop = _PlyProperty(
-                    parts[4], _ply_type(path, parts[3], lineno), _ply_type(path, parts[2], lineno)
-                )
-                if prop.count_type[0] == "f":
+                count_type = _ply_type(path, parts[2], lineno)
+                if count_type[0] == "f":
                     raise MeshFileError(path, "list count type must be an integer", lineno)
+                prop = _PlyProperty(parts[4], _ply_type(path, parts[3], lineno), count_type)
             elif len(parts) == 3:
                 prop = _PlyProperty(parts[2], _ply_type(path, parts[1], lineno))
             else:
@@ -495,13 +453,13 @@ def _ply_ascii_body(
     elements: list[_PlyElement],
     header_lines: int,
     wanted: tuple[_PlyElement, ...],
-) -> dict[tuple[str, str], object]:
+) -> dict[tuple[str, str], Any]:
     rows = [
         (lineno, parts)
         for lineno, raw in enumerate(body.decode("utf-8", errors="replace").splitlines(), 1)
         if (parts := raw.split())
     ]
-    columns: dict[tuple[str, str], object] = {}
+    columns: dict[tuple[str, str], Any] = {}
     cursor = 0
     for element in elements:
         chunk = rows[cursor : cursor + element.count]
@@ -574,8 +532,8 @@ def _ply_binary_body(
     order: str,
     elements: list[_PlyElement],
     wanted: tuple[_PlyElement, ...],
-) -> dict[tuple[str, str], object]:
-    columns: dict[tuple[str, str], object] = {}
+) -> dict[tuple[str, str], Any]:
+    columns: dict[tuple[str, str], Any] = {}
     for element in elements:
         if all(p.count_type is None for p in element.props):
             dtype = np.dtype([(f"p{i}", order + p.type) for i, p in enumerate(element.props)])
@@ -608,7 +566,8 @@ def _ply_binary_lists(
         return offset, {p.name: empty for p in element.props if p.count_type is not None}
     # Fast path: when every row repeats the first row's list lengths (all triangles, all quads)
     # the element is a fixed-size record and numpy reads it in one go.
-    fields, pos = [], offset
+    fields: list[tuple[Any, ...]] = []
+    pos = offset
     for i, prop in enumerate(element.props):
         if prop.count_type is None:
             fields.append((f"p{i}", order + prop.type))
@@ -646,10 +605,10 @@ def _ply_binary_lists_slow(
     path: Path, data: bytes, offset: int, order: str, element: _PlyElement
 ) -> tuple[int, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """Row-by-row reading for lists of varying length (mixed polygon meshes, usually small)."""
-    plan = []
+    plan: list[tuple[struct.Struct | None, np.dtype, int, str]] = []
     for prop in element.props:
         if prop.count_type is None:
-            plan.append((None, None, np.dtype(prop.type).itemsize, prop.name))
+            plan.append((None, np.dtype(prop.type), np.dtype(prop.type).itemsize, prop.name))
         else:
             code = order + np.dtype(prop.count_type).char
             plan.append((struct.Struct(code), np.dtype(order + prop.type), 0, prop.name))
@@ -679,7 +638,7 @@ def _ply_binary_lists_slow(
             raise MeshFileError(
                 path, f"file ends inside element '{element.name}' row {row} (byte {size_of})"
             )
-    lists = {}
+    lists: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for counter, item, _, name in plan:
         if counter is None:
             continue

@@ -10,29 +10,38 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import logging
+import multiprocessing
+import os
 import secrets
+import socket
 import weakref
 from collections import OrderedDict
 from collections.abc import AsyncIterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from aiohttp import web
 
-from lattice_core.atomic import remove_stale_temporaries
+from lattice_core.atomic import atomic_write, remove_stale_temporaries
 from session.auth import AuthError, Claims, TokenSigner, load_secret
 from session.clock import Clock, MonotonicClock
 from session.connection import Connection
-from session.jobs import Busy, JobRunner
+from session.jobs import Busy, JobRunner, limit_memory
 from session.listener import ConnectionGate, ConnectionLimits
-from session.models import ModelStore, private_folder
+from session.models import FILE_MODE, ModelEntry, ModelStore, inspect_lat, private_folder
 from session.ops import read_id
 from session.protocol import CLOSE_GOING_AWAY, Limits, encode_frame
 from session.room import Room, RoomConfig
 from session.scene import role_of
 from session.store import OpLog, SessionInfo, SessionNotFound, open_store
+
+if TYPE_CHECKING:
+    from session.cluster import ClusterNode
+    from session.store_redis import RedisOpLog
 
 log = logging.getLogger("lattice.session")
 
@@ -60,7 +69,8 @@ class ServerConfig:
         session; more are refused with 429 (``busy``).
     max_jobs / max_jobs_per_session / job_memory: conversion and reconstruction jobs at once,
         and the address space of each job's process (session.jobs).
-    decode_slots: .lat and recording decodes at once (each in a worker thread).
+    decode_slots: .lat decodes at once, each in a worker process of its own (capped at
+        ``job_memory``), and recording checks at once (worker threads).
     socket_send_buffer: SO_SNDBUF requested for every WebSocket connection (Linux doubles it
         and stops autotuning it), so that a slow client holds at most its send queue
         (``limits.send_queue_bytes``) plus this much kernel memory; autotuning would grow it
@@ -74,6 +84,15 @@ class ServerConfig:
     keepalive_timeout: seconds an idle HTTP keep-alive connection is kept.
     inline_model_bytes: model bytes sent on the socket to a client that asks for them in its
         hello (``inline_models``), smallest models first, saving it a round trip per model.
+    store_url: ``redis://HOST:PORT/DB`` (or ``rediss://``; password in $LATTICE_REDIS_PASSWORD)
+        to share sessions, models, recordings and the signing secret with other processes
+        (session.cluster); None: the embedded SQLite store of this data dir.
+    redis_prefix / redis_lease_ms / redis_retain / redis_wait_replicas: key prefix, how long
+        an owner's lease lasts unrenewed, records kept in a stream behind its snapshot, and
+        replicas each append waits for (session.store_redis).
+    allow_volatile_store: start even when Redis's configuration does not make appends durable
+        (acks could then be lost with Redis); the default refuses to start.
+    node: this process's name in the cluster (default: host, pid and a random suffix).
     """
 
     data_dir: Path
@@ -95,6 +114,13 @@ class ServerConfig:
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)
     keepalive_timeout: float = 15.0
     inline_model_bytes: int = 64 << 10
+    store_url: str | None = None
+    redis_prefix: str = "lattice"
+    redis_lease_ms: int = 2000
+    redis_retain: int = 10_000
+    redis_wait_replicas: int = 0
+    allow_volatile_store: bool = False
+    node: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,12 +141,20 @@ class SessionServer:
         self.config = config
         self.clock: Clock = config.clock or MonotonicClock()
         self.data_dir = private_folder(Path(config.data_dir))
-        self.signer = TokenSigner(load_secret(self.data_dir), self.clock)
-        self.models = ModelStore(self.data_dir / "models", max_bytes=config.max_model_bytes)
-        self.models.recover()
         self.uploads_dir = private_folder(self.data_dir / UPLOADS_FOLDER)
         remove_stale_temporaries(self.uploads_dir)
-        self.store: OpLog = config.store or open_store(self.data_dir)
+        self.cluster: ClusterNode | None = None
+        self.redis: RedisOpLog  # with a Redis store: the store, as the cluster sees it
+        self.durability: str = "acks follow SQLite commits (WAL, synchronous=FULL)"
+        if config.store_url is not None:
+            self._open_redis(config)
+        else:
+            self.signer = TokenSigner(load_secret(self.data_dir), self.clock)
+            self.models: ModelStore = ModelStore(
+                self.data_dir / "models", max_bytes=config.max_model_bytes
+            )
+            self.models.recover()
+            self.store: OpLog = config.store or open_store(self.data_dir)
         self.rooms: dict[str, Room] = {}
         self._room_locks: dict[str, asyncio.Lock] = {}
         self.connections: weakref.WeakSet[Connection] = weakref.WeakSet()
@@ -131,6 +165,8 @@ class SessionServer:
             memory_limit=config.job_memory,
         )
         self.decode_slots = asyncio.Semaphore(config.decode_slots)
+        self.replay_checks = asyncio.Semaphore(config.decode_slots)
+        self._decode_pool: ProcessPoolExecutor | None = None
         self._uploads: dict[str, int] = {}
         self._model_counts: dict[str, dict] = {}
         self._model_bytes: OrderedDict[str, bytes] = OrderedDict()
@@ -139,7 +175,102 @@ class SessionServer:
         self.gate: ConnectionGate | None = None  # the listening socket's, once it listens
         self._closing = False
 
+    def _open_redis(self, config: ServerConfig) -> None:
+        import redis
+
+        from session.cluster import ClusterNode
+        from session.models import RedisModelStore
+        from session.store_redis import RedisOpLog, connect, secret_from_redis, sync_client
+
+        assert config.store_url is not None
+        node = config.node or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
+        self.redis = RedisOpLog(
+            connect(config.store_url),
+            node=node,
+            prefix=config.redis_prefix,
+            lease_ms=config.redis_lease_ms,
+            retain=config.redis_retain,
+            wait_replicas=config.redis_wait_replicas,
+        )
+        self.store = self.redis
+        self._redis_sync: redis.Redis = sync_client(config.store_url)
+        self.signer = TokenSigner(
+            secret_from_redis(self._redis_sync, config.redis_prefix), self.clock
+        )
+        self.models = RedisModelStore(
+            self._redis_sync, config.redis_prefix, max_bytes=config.max_model_bytes
+        )
+        self.cluster = ClusterNode(self.redis, self.clock)
+
+    async def start(self) -> None:
+        """What needs the event loop: with Redis, check what an ack will mean and join the
+        cluster (raises StoreError if Redis's configuration cannot make appends durable and
+        ``allow_volatile_store`` is off)."""
+        if self.cluster is None:
+            return
+        from session.store import StoreError
+        from session.store_redis import durability
+
+        report = await durability(self.redis.client, self.config.redis_wait_replicas)
+        self.durability = report.describe()
+        if not report.durable and not self.config.allow_volatile_store:
+            raise StoreError(
+                f"{self.durability}. Configure Redis with appendonly yes and appendfsync always "
+                "(or run a replica and pass --redis-wait-replicas 1), or start with "
+                "--allow-volatile-store to accept it"
+            )
+        await self.cluster.start()
+
+    async def put_blob(self, kind: str, sha256: str, data: bytes) -> None:
+        """Store content-addressed bytes (recordings) where every process of the server can
+        read them: DATA/<kind>/<sha256>, or Redis with a Redis store."""
+        if self.cluster is not None:
+            await self.redis.client.set(f"{self.config.redis_prefix}:blob:{kind}:{sha256}", data)
+            return
+        folder = private_folder(self.data_dir / kind)
+        path = folder / sha256
+        if not path.exists():
+            await asyncio.to_thread(atomic_write, path, data, mode=FILE_MODE)
+
+    async def get_blob(self, kind: str, sha256: str) -> bytes | None:
+        if self.cluster is not None:
+            value: Any = await self.redis.client.get(
+                f"{self.config.redis_prefix}:blob:{kind}:{sha256}"
+            )
+            return value
+        try:
+            return await asyncio.to_thread((self.data_dir / kind / sha256).read_bytes)
+        except FileNotFoundError:
+            return None
+
     # -- models ---------------------------------------------------------------------------------
+    async def store_lat(self, data: bytes, session: str | None) -> ModelEntry:
+        """Validate and store uploaded .lat bytes: decoded in a worker process (at most
+        ``decode_slots`` at once), so that a stream built to be expensive costs neither the
+        event loop nor this process's memory. Raises ModelError."""
+        entry = await asyncio.to_thread(self.models.entry, hashlib.sha256(data).hexdigest())
+        if entry is None:
+            async with self.decode_slots:
+                entry = await asyncio.get_running_loop().run_in_executor(
+                    self._decoders(),
+                    inspect_lat,
+                    data,
+                    self.models.max_bytes,
+                    self.models.max_vertices,
+                    self.models.max_faces,
+                )
+        return await asyncio.to_thread(self.models.put_lat, data, session, entry)
+
+    def _decoders(self) -> ProcessPoolExecutor:
+        if self._decode_pool is None:
+            self._decode_pool = ProcessPoolExecutor(
+                max_workers=self.config.decode_slots,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=limit_memory,
+                initargs=(self.config.job_memory,),
+            )
+        return self._decode_pool
+
     def model_info(self, sha256: str) -> dict | None:
         """Counts of an uploaded model (memoised: models are immutable)."""
         info = self._model_counts.get(sha256)
@@ -253,9 +384,17 @@ class SessionServer:
             if room is None or room.failed is not None:
                 if await self.store.get_session(session) is None:
                     raise SessionNotFound(f"session {session!r} does not exist")
-                room = await Room.open(
-                    session, self.store, self.clock, self.resource, self.config.room
-                )
+                if self.cluster is not None:
+                    from session.cluster import ClusterRoom
+
+                    room = await ClusterRoom.open_in(
+                        session, self.redis, self.clock, self.resource, self.config.room,
+                        self.cluster,
+                    )  # fmt: skip
+                else:
+                    room = await Room.open(
+                        session, self.store, self.clock, self.resource, self.config.room
+                    )
                 self.rooms[session] = room
             return room
 
@@ -273,10 +412,15 @@ class SessionServer:
         """Stop jobs, flush and snapshot every room, close every connection (GOING_AWAY)."""
         self._closing = True
         await self.jobs.close()
+        if self._decode_pool is not None:
+            self._decode_pool.shutdown(wait=False, cancel_futures=True)
         for room in list(self.rooms.values()):
             await room.close()
         for conn in list(self.connections):
             conn.close_soon(CLOSE_GOING_AWAY, "server shutting down")
+        if self.cluster is not None:
+            await self.cluster.close()
+            self._redis_sync.close()
 
     def statistics(self) -> ServerStatistics:
         return ServerStatistics(

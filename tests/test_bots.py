@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+import aiohttp
 import numpy as np
 import pytest
 import pytest_asyncio
@@ -29,8 +30,9 @@ from clients.bots.metrics import (
     process_cpu_seconds,
     process_page_faults,
 )
-from clients.bots.runner import DataDirMinter, LocalBarrier, converge
+from clients.bots.part import LocalBarrier, converge
 from clients.bots.throttle import ThrottledProxy
+from clients.bots.tokens import DataDirMinter
 from session.protocol import Limits
 from session.server import ServerConfig, start_server
 
@@ -121,6 +123,7 @@ async def test_reconnect_storm_resumes_everyone_exactly_once(server):
     assert report["messages"]["reconnects"] >= 6
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_path):
     limits = Limits(send_queue_bytes=16 * 1024)
@@ -161,6 +164,7 @@ async def test_slow_reader_falls_behind_with_bounded_queue_and_converges(tmp_pat
     assert len(slow["resync_at"]) <= slow["resyncs"]  # seen by the 1 s samples, or at the end
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_isolated_bot_runs_idle_answers_calls_and_reports(server):
     from clients.bots.isolated import IsolatedBot, IsolatedSpec
@@ -289,6 +293,7 @@ async def test_conference_against_the_relay(tmp_path):
     assert report["ack_ms"]["count"] > 0 and report["server_cpu"] is not None
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_two_bot_processes_merge_their_measurements(server):
     report = (await run(config(server, "conference", 4, 1.0, sessions=2, procs=2))).report
@@ -324,7 +329,7 @@ def test_config_rejects_bad_arguments(tmp_path):
 
 def test_report_fails_loudly_on_divergence():
     from clients.bots.report import build_report
-    from clients.bots.runner import _Watch
+    from clients.bots.watch import Watch
 
     cfg = RunConfig(
         url="http://127.0.0.1:1", scenario="conference", clients=2, duration=1.0, token="x.y"
@@ -346,7 +351,7 @@ def test_report_fails_loudly_on_divergence():
         "offline": [],
         "timeline": {"lag_max_ms": [], "gc_pauses": []},
     }
-    report = build_report(cfg, Recorder(), [part], None, _Watch(None, CpuSampler([])), None, 1.0)
+    report = build_report(cfg, Recorder(), [part], None, Watch(None, CpuSampler([])), None, 1.0)
     assert report["converged"] is False and report["passed"] is False
     assert any("diverged ['b0001']" in f for f in report["failures"])
     assert any("1 gaps" in f for f in report["failures"])
@@ -378,8 +383,9 @@ def threaded_server(tmp_path):
     loop.close()
 
 
+@pytest.mark.slow
 def test_cli_json_plot_and_exit_codes(threaded_server, tmp_path, capsys):
-    from lattice_core.cli import main
+    from lattice_cli import main
 
     running = threaded_server
     png = tmp_path / "out" / "bots.png"
@@ -405,7 +411,7 @@ def test_cli_json_plot_and_exit_codes(threaded_server, tmp_path, capsys):
 
 
 def test_cli_mints_tokens_over_http_with_an_admin_token(threaded_server, capsys):
-    from lattice_core.cli import main
+    from lattice_cli import main
     from session.auth import ADMIN_SESSION
 
     running = threaded_server
@@ -524,20 +530,24 @@ async def test_bots_read_frames_in_the_socket_callback_and_miss_none(server):
     stats = viewer.statistics()
     await sender.close()
     await viewer.close()
-    assert stats.direct_delivery and sender.statistics().direct_delivery is False  # closed
+    # The shortcut through aiohttp's internals (clients/direct_frames.py, measured by
+    # bench/client_frames.py) must still install: an aiohttp upgrade that breaks it fails here.
+    assert stats.direct_delivery, (
+        f"DirectFrames did not install on aiohttp {aiohttp.__version__}: update "
+        "clients/direct_frames.py to its reader internals, or drop the shortcut"
+    )
+    assert sender.statistics().direct_delivery is False  # closed
     assert [f["ct"] for f in got] == [float(k) for k in range(200)]  # in order, none lost
     assert stats.eph_received == 200 and stats.ops_applied >= 1
 
 
 @pytest.mark.asyncio
-async def test_client_pings_a_silent_server_and_reconnects(monkeypatch):
+async def test_client_pings_a_silent_server_and_reconnects():
     import msgpack
     from aiohttp import WSMsgType, web
 
-    import clients.client
     from clients.client import SessionClient
 
-    monkeypatch.setattr(clients.client, "HEARTBEAT", 0.2)
     seen: list[list[str]] = []
 
     async def silent(request: web.Request) -> web.WebSocketResponse:
@@ -557,7 +567,7 @@ async def test_client_pings_a_silent_server_and_reconnects(monkeypatch):
     site = web.TCPSite(runner, "127.0.0.1", 0)
     await site.start()
     port = runner.addresses[0][1]
-    client = SessionClient(f"http://127.0.0.1:{port}", "t", backoff_base=0.01)
+    client = SessionClient(f"http://127.0.0.1:{port}", "t", backoff_base=0.01, heartbeat=0.2)
     try:
         with pytest.raises(TimeoutError):
             await client.connect(timeout=1.0)

@@ -21,12 +21,12 @@ import pytest
 import pytest_asyncio
 from PIL import Image
 
+from lattice_testkit.web import WEB
 from session.demo import setup_demo
 from session.server import ServerConfig, start_server
 from session.web import CONTENT_SECURITY_POLICY
-from tests.web_support import WEB
 
-pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
+pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.asyncio(loop_scope="session")]
 
 XSS = "<img src=x onerror=alert(1)>"
 BACKGROUND = np.array([0x20, 0x24, 0x2B])

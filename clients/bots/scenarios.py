@@ -130,6 +130,7 @@ async def annotate(bot: Bot, nodes: list[str], period: float) -> None:
         r = bot.rng.random()
         node = bot.rng.choice(nodes)
         anchor = [node, bot.rng.randrange(_patches(bot, node)), bot.rng.random(), bot.rng.random()]
+        op: dict[str, object]
         if r < 0.3:
             op = {"type": "chat.post", "text": f"bot {bot.index}: message {k}"}
         elif mine and (len(mine) >= KEEP_ANNOTATIONS or r < 0.45):
@@ -388,12 +389,6 @@ async def abuse(run: SessionRun) -> None:
 
 #: Shortest time the abuse scenario's ``@probing`` phase stays open (s).
 MIN_PROBING_S = 0.5
-
-# Option defaults that differ per scenario (the slow reader needs a stream it cannot keep up
-# with); an explicit option always wins.
-SCENARIO_DEFAULTS: dict[str, dict] = {
-    "slow-reader": {"sculptors": 1, "sculpt_hz": 20.0, "phase_warmup": 2.0}
-}
 
 SCENARIOS: dict[str, Scenario] = {
     "conference": conference,

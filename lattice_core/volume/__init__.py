@@ -6,6 +6,7 @@ space), so slices and models made from one volume line up. The dense surface ste
 conversion to a Lattice mesh (``lattice_core.convert``).
 """
 
+from lattice_core.volume.bounded import MAX_VOLUME_BYTES
 from lattice_core.volume.contours import (
     ContourSlice,
     ContourStack,
@@ -17,7 +18,6 @@ from lattice_core.volume.nrrd import read_nrrd, write_nrrd
 from lattice_core.volume.phantom import HeadGeometry, head_phantom
 from lattice_core.volume.readers import read_volume
 from lattice_core.volume.reconstruct import (
-    ConversionUnavailable,
     DenseSurface,
     reconstruct,
     reconstruct_surface,
@@ -30,9 +30,9 @@ from lattice_core.volume.surface import marching_cubes_surface, taubin_smooth
 from lattice_core.volume.tiling import tile_contour_stack
 
 __all__ = [
+    "MAX_VOLUME_BYTES",
     "ContourSlice",
     "ContourStack",
-    "ConversionUnavailable",
     "DenseSurface",
     "HeadGeometry",
     "Progress",

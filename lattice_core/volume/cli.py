@@ -1,4 +1,5 @@
-"""``lattice reconstruct`` and ``lattice slices``: registered in :data:`lattice_core.cli.COMMANDS`.
+"""``lattice reconstruct`` and ``lattice slices`` (registered in pyproject.toml's
+``lattice.commands`` entry points).
 
 Each ``add_*`` function receives its argparse sub-parser. Volume and reconstruction errors print
 ``lattice: error: <message>`` on stderr and exit with status 2; progress goes to stderr.
@@ -8,10 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
 
+from lattice_core.atomic import atomic_write
+from lattice_core.volume.bounded import MAX_VOLUME_BYTES
 from lattice_core.volume.data import VolumeError
 
 
@@ -22,7 +26,7 @@ def _triple(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not three comma-separated numbers") from None
     if len(values) != 3:
         raise argparse.ArgumentTypeError(f"{text!r} must be three comma-separated numbers X,Y,Z")
-    return values  # type: ignore[return-value]
+    return values[0], values[1], values[2]
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -32,7 +36,21 @@ def _pair(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not two comma-separated numbers") from None
     if len(values) != 2:
         raise argparse.ArgumentTypeError(f"{text!r} must be CENTER,WIDTH")
-    return values  # type: ignore[return-value]
+    return values[0], values[1]
+
+
+_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+
+
+def byte_size(text: str) -> int:
+    """``"2G"``, ``"512M"``, ``"64KiB"`` or ``"1000000"`` as bytes (K, M, G, T: powers of 1024)."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([kmgt]?)(?:i?b)?\s*", text.lower())
+    if match is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a size such as 2G, 512M or 1000000")
+    value = int(float(match.group(1)) * _UNITS[match.group(2)])
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least one byte")
+    return value
 
 
 def _add_volume_options(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +65,13 @@ def _add_volume_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--series", type=int, metavar="N", help="DICOM SeriesNumber to read")
     group.add_argument(
         "--fill-missing", action="store_true", help="interpolate missing DICOM slices"
+    )
+    group.add_argument(
+        "--max-volume-bytes",
+        type=byte_size,
+        default=MAX_VOLUME_BYTES,
+        metavar="SIZE",
+        help="refuse volumes whose voxels would take more (default 2G; K/M/G suffixes)",
     )
 
 
@@ -82,6 +107,7 @@ def _read(args: argparse.Namespace, progress):
         series=args.series,
         fill_missing=args.fill_missing,
         progress=progress,
+        max_bytes=args.max_volume_bytes,
     )
 
 
@@ -89,6 +115,7 @@ def _read(args: argparse.Namespace, progress):
 
 
 def add_reconstruct(parser: argparse.ArgumentParser) -> None:
+    """CT/MR volume -> Lattice mesh"""
     parser.description = (
         "Segment a structure of a CT/MR volume, build its closed surface in the volume's world "
         "millimetres and convert it to a Lattice mesh (.lat)."
@@ -129,20 +156,10 @@ def add_reconstruct(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_reconstruct(args: argparse.Namespace) -> int:
-    from lattice_core.volume.reconstruct import (
-        ConversionUnavailable,
-        conversion_function,
-        convert_surface,
-        reconstruct_surface_with_info,
-    )
+    from lattice_core.volume.reconstruct import convert_surface, reconstruct_surface_with_info
 
     if args.output is None and args.dense is None:
         return _fail("give -o OUT.lat, --dense DENSE.ply, or both")
-    if args.output is not None:
-        try:
-            conversion_function()  # before reading anything: say at once if it cannot work
-        except ConversionUnavailable as exc:
-            return _fail(str(exc))
     progress = _StderrProgress("reconstruct", args.quiet or args.json)
     times: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -189,7 +206,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
             )
         except ValueError as exc:
             return _fail(f"conversion failed: {exc}")
-        args.output.write_bytes(result.data)
+        atomic_write(args.output, result.data)
         times["convert"] = time.perf_counter() - t1
         out["output"] = str(args.output)
         out["bytes"] = len(result.data)
@@ -223,6 +240,7 @@ def _run_reconstruct(args: argparse.Namespace) -> int:
 
 
 def add_slices(parser: argparse.ArgumentParser) -> None:
+    """volume slice -> PNG with its placement"""
     parser.description = (
         "Write one slice of a volume as a PNG with a window, and beside it a .json with the "
         "slice's placement in world (model) millimetres."

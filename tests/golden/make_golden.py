@@ -50,8 +50,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import lattice_core as lc
 from lattice_core import LatticeMesh, codec
 from lattice_core.demo import demo_model
-from tests import shapes
-from tests.test_codec import mixed_polygons, two_components
+from lattice_testkit import shapes
+from lattice_testkit.shapes import mixed_polygons, two_components
 
 OUT = Path(__file__).resolve().parent / "v1"
 SURFACE_FORMAT = 1

@@ -1,6 +1,6 @@
 // The .lat decoder against the Python codec: the frozen tests/golden/v1 streams (and v1/lat,
 // every flag and the surface zoo), and the rejection rules of docs/format.md (every strict
-// prefix, an extra byte, a flipped header).
+// prefix, an extra byte, a flipped header, counts the payload cannot hold).
 
 import assert from "node:assert/strict";
 import { readFile, readdir } from "node:fs/promises";
@@ -56,6 +56,19 @@ test("every strict prefix, an extra byte and a flipped header are rejected", asy
     corrupt[corrupt.length - 6] ^= 0x10;
     assert.throws(() => decodeLattice(corrupt), /checksum/, `${name}: payload bit flip`);
   }
+});
+
+test("counts the payload cannot hold are refused before the work they claim", async () => {
+  const { crc32 } = await import("node:zlib");
+  const bytes = new Uint8Array(await readFile(join(FROZEN, "cube_default.lat")));
+  assert.equal(bytes[6], 8); // vertex_count, one varint byte
+  const body = [...bytes.subarray(0, 6), 0x80, 0x89, 0x7a, ...bytes.subarray(7, bytes.length - 4)];
+  const forged = new Uint8Array([...body, 0, 0, 0, 0]);
+  new DataView(forged.buffer).setUint32(body.length, crc32(Uint8Array.from(body)), true);
+  assert.throws(
+    () => decodeLattice(forged),
+    (err) => err instanceof CodecError && err.field === "payload_length" && /cannot hold 2000000 vertices and 6 faces/.test(err.message),
+  );
 });
 
 test("limits are checked before decoding", async () => {

@@ -1,5 +1,5 @@
 // The .lat decoder (docs/format.md), a port of lattice_core/codec/ module for module:
-// errors.js, header.js, rangecoder.js, connectivity.js, geometry.js and lat.js. decodeLattice
+// errors.js, header.js, rangecoder.js, budget.js, connectivity.js, geometry.js and lat.js. decodeLattice
 // is the entry point; every decoding failure is a CodecError.
 
 export {

@@ -5,6 +5,7 @@
 
 import { createLatticeMesh } from "../mesh.js";
 import { LatticeMeshError } from "../topology.js";
+import { checkRoom, headerFloor, remainingFloor } from "./budget.js";
 import { DecoderIO, traverse } from "./connectivity.js";
 import { CodecError, MAX_FACES, MAX_UNITS_BYTES, MAX_VERTICES } from "./errors.js";
 import { MAX_GRID, bitLength, decodeLossless, decodeQuantised, decodeWeights, dequantise, predictionPlan } from "./geometry.js";
@@ -20,10 +21,6 @@ export const FLAG_METADATA = 1 << 3;
 export const FLAG_ORDER = 1 << 4;
 export const FLAG_GRID_F64 = 1 << 5;
 const KNOWN_FLAGS = 0x3f;
-// A valid stream satisfies 3 * vertex_count + face_count <= this * (payload_length + 16): every
-// vertex costs at least three coded decisions and every face one, and no decision costs less
-// than -log2(4081/4096) bits. The decoder rejects headers that break it before decoding.
-export const ELEMENTS_PER_PAYLOAD_BYTE = 1600;
 
 /**
  * @typedef {import("./header.js").MetadataValue} MetadataValue
@@ -102,14 +99,33 @@ export function decodeLattice(data, { maxVertices = MAX_VERTICES, maxFaces = MAX
     const hex = (/** @type {number} */ x) => `0x${x.toString(16).padStart(8, "0")}`;
     throw new CodecError(end, "checksum", `crc32 is ${hex(computed)}, stream says ${hex(stored)} (corrupted)`);
   }
-  if (3 * nVertices + nFaces > ELEMENTS_PER_PAYLOAD_BYTE * (payloadLength + 16)) {
-    throw new CodecError(start, "payload_length", `${payloadLength} bytes cannot hold ${nVertices} vertices and ${nFaces} faces`);
-  }
+  const sections = {
+    vertexWeights: Boolean(flags & FLAG_VERTEX_WEIGHTS),
+    edgeWeights: Boolean(flags & FLAG_EDGE_WEIGHTS),
+    order: Boolean(flags & FLAG_ORDER),
+  };
+  checkRoom(headerFloor(nVertices, nFaces, sections), payloadLength, {
+    offset: start,
+    field: "payload_length",
+    what: `${nVertices} vertices and ${nFaces} faces`,
+  });
 
   let section = "connectivity";
   const dec = new RangeDecoder(data, start, end, (offset, reason) => new CodecError(offset, section, reason));
   const fail = (/** @type {string} */ reason) => new CodecError(dec.pos, section, reason);
   const trav = traverse(new DecoderIO(dec, fail), nVertices, nFaces, fail);
+  let canonEdges = canonicalEdges(trav.faces, nVertices);
+  const names = [
+    "positions",
+    ...[["vertex_weights", sections.vertexWeights], ["edge_weights", sections.edgeWeights], ["order", sections.order]]
+      .filter(([, on]) => on)
+      .map(([name]) => name),
+  ];
+  checkRoom(remainingFloor(nVertices, trav.faces.map((f) => f.length), canonEdges.length / 2, sections), dec.available(), {
+    offset: dec.pos,
+    field: "positions",
+    what: `${names.join(" + ")} of ${nVertices} vertices and ${nFaces} faces`,
+  });
   const plan = predictionPlan(trav);
   section = "positions";
   let positions = grid ? dequantise(decodeQuantised(dec, plan, grid, fail), grid) : decodeLossless(dec, plan, fail);
@@ -118,7 +134,6 @@ export function decodeLattice(data, { maxVertices = MAX_VERTICES, maxFaces = MAX
     section = "vertex_weights";
     vertexWeights = decodeWeights(dec, nVertices, lossless);
   }
-  let canonEdges = canonicalEdges(trav.faces, nVertices);
   /** @type {Float64Array | null} */
   let edgeWeights = null;
   if (flags & FLAG_EDGE_WEIGHTS) {

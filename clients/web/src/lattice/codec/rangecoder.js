@@ -88,6 +88,11 @@ export class RangeDecoder {
     return value;
   }
 
+  /** Bytes the decoder may still read: the rest of the payload and the padding left. */
+  available() {
+    return this.end - this.pos + MAX_PADDING - this.padding;
+  }
+
   checkEnd() {
     if (this.pos !== this.end) throw this.fail(this.pos, `${this.end - this.pos} payload bytes left after the last symbol`);
   }
