@@ -50,6 +50,7 @@ class Job:
     result: dict | None = None
     error: str | None = None
     finished: float | None = None
+    result_key: str = "model"  # the key of the result in to_json ("model", "volume")
 
     def to_json(self) -> dict:
         out: dict[str, Any] = {
@@ -60,7 +61,7 @@ class Job:
             "progress": round(self.progress, 4),
         }
         if self.result is not None:
-            out["model"] = self.result
+            out[self.result_key] = self.result
         if self.error is not None:
             out["error"] = self.error
         return out
@@ -153,11 +154,13 @@ class JobRunner:
         finish: Callable[[bytes], Awaitable[dict]],
         *,
         cleanup: Callable[[], None] | None = None,
+        result_key: str = "model",
     ) -> Job:
         """Start ``target`` (``"module:function"``, called as ``function(*args, progress=...)``
         in a child process, returning bytes); ``finish(result)`` then runs in this process and
-        gives the job's result (e.g. the stored model's JSON). ``cleanup`` runs when the job ends
-        either way. Raises Busy when over a limit (and runs ``cleanup`` then too)."""
+        gives the job's result (e.g. the stored model's JSON, shown under ``result_key``).
+        ``cleanup`` runs when the job ends either way. Raises Busy when over a limit (and runs
+        ``cleanup`` then too)."""
         self._prune()
         running = [j for j in self._jobs.values() if j.state in ("queued", "running")]
         if len(running) >= self.max_running or (
@@ -170,7 +173,7 @@ class JobRunner:
                 f"{len(running)} jobs are running (at most {self.max_running}, "
                 f"{self.max_per_session} per session); try again when one has finished"
             )
-        job = Job(secrets.token_hex(8), session, kind)
+        job = Job(secrets.token_hex(8), session, kind, result_key=result_key)
         self._jobs[job.id] = job
         self._started += 1
         task = asyncio.get_running_loop().create_task(

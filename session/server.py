@@ -5,7 +5,11 @@ Routes (docs/protocol.md has the details):
     POST /api/models                  upload a .lat, or a dense STL/OBJ/PLY (converted in a job)
     GET  /api/models/{sha256}         the .lat bytes; immutable, ETag, cacheable
     GET  /api/models/{sha256}/info    counts
-    GET  /api/jobs/{id}               progress of a conversion job
+    GET  /api/jobs/{id}               progress of a conversion, volume or reconstruction job
+    POST /api/volumes                 upload a CT/MR volume (parsed in a job; session.volume_api)
+    GET  /api/volumes/{sha256}        its geometry
+    GET  /api/volumes/{sha256}/slices/{axis}/{index}?window=&level=   a slice as a PNG
+    POST /api/volumes/{sha256}/reconstruct   a structure as a model of the session (a job)
     POST /api/sessions                create a session (admin token)
     GET  /api/sessions                list sessions (admin token)
     GET  /api/sessions/{id}           head, epoch, scene hash, who is online
@@ -34,6 +38,7 @@ from aiohttp import web
 from session.listener import GuardedSite
 from session.rest import JSON_BODY_LIMIT, RedactingAccessLogger, add_api_routes
 from session.service import SERVER_KEY, ServerConfig, ServerStatistics, SessionServer
+from session.volume_api import add_volume_routes
 from session.web import add_web_routes
 from session.ws import ws_handler
 
@@ -71,6 +76,7 @@ def create_app(config: ServerConfig) -> web.Application:
     app.on_shutdown.append(on_shutdown)
     app.router.add_get("/ws", ws_handler)
     add_api_routes(app)
+    add_volume_routes(app)
     for entry in sorted(entry_points(group=ROUTES_GROUP), key=lambda e: e.name):
         entry.load()(app)
     add_web_routes(app)  # the browser client at / and /join, and the CSP (session/web.py)

@@ -1,9 +1,10 @@
 """The state one server process shares between its WebSocket and HTTP handlers.
 
-:class:`SessionServer` holds the rooms, the op log, the model store, the token signer, the job
-runner and the limits on uploads, and answers the questions both kinds of handler ask: which
-role does this token have in its session now (a kick or a revoke counts at once, whatever the
-token says), may it read this model, and which model bytes go inline on a new connection.
+:class:`SessionServer` holds the rooms, the op log, the model and volume stores, the slice
+images, the token signer, the job runner and the limits on uploads, and answers the questions
+both kinds of handler ask: which role does this token have in its session now (a kick or a
+revoke counts at once, whatever the token says), may it read this model or volume, and which
+model bytes go inline on a new connection.
 """
 
 from __future__ import annotations
@@ -29,10 +30,13 @@ from session.jobs import Busy, JobRunner
 from session.listener import ConnectionGate, ConnectionLimits
 from session.models import ModelStore, private_folder
 from session.ops import read_id
+from session.optypes.volumes import volumes as scene_volumes
 from session.protocol import CLOSE_GOING_AWAY, Limits, encode_frame
 from session.room import Room, RoomConfig
 from session.scene import role_of
+from session.slice_images import SliceImages
 from session.store import OpLog, SessionInfo, SessionNotFound, open_store
+from session.volumes import VolumeStore
 
 log = logging.getLogger("lattice.session")
 
@@ -74,6 +78,9 @@ class ServerConfig:
     keepalive_timeout: seconds an idle HTTP keep-alive connection is kept.
     inline_model_bytes: model bytes sent on the socket to a client that asks for them in its
         hello (``inline_models``), smallest models first, saving it a round trip per model.
+    max_volume_bytes: bytes of the sample array of one parsed volume (the volume readers'
+        ``max_bytes``: what a file's header claims is checked against it before allocating).
+    slice_cache_bytes: slice-image PNG bytes kept in memory (session.slice_images).
     """
 
     data_dir: Path
@@ -95,6 +102,8 @@ class ServerConfig:
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)
     keepalive_timeout: float = 15.0
     inline_model_bytes: int = 64 << 10
+    max_volume_bytes: int = 1 << 30
+    slice_cache_bytes: int = 32 << 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,6 +127,11 @@ class SessionServer:
         self.signer = TokenSigner(load_secret(self.data_dir), self.clock)
         self.models = ModelStore(self.data_dir / "models", max_bytes=config.max_model_bytes)
         self.models.recover()
+        self.volumes = VolumeStore(self.data_dir / "volumes")
+        self.volumes.recover()
+        self.slices = SliceImages(
+            self.volumes, max_bytes=config.slice_cache_bytes, slots=config.decode_slots
+        )
         self.uploads_dir = private_folder(self.data_dir / UPLOADS_FOLDER)
         remove_stale_temporaries(self.uploads_dir)
         self.store: OpLog = config.store or open_store(self.data_dir)
@@ -151,8 +165,13 @@ class SessionServer:
         return info
 
     def resource(self, kind: str, key: str) -> dict | None:
-        """What an op refers to, for its stamp hook (session.room.Resources)."""
-        return self.model_info(key) if kind == "model" else None
+        """What an op refers to, for its stamp hook (session.room.Resources): a model's counts
+        or a volume's ``volume_info``."""
+        if kind == "model":
+            return self.model_info(key)
+        if kind == "volume":
+            return self.volumes.info(key)
+        return None
 
     async def model_bytes(self, sha256: str) -> bytes | None:
         """A stored model's bytes, from a bounded in-memory cache."""
@@ -219,6 +238,18 @@ class SessionServer:
         if sha256 in room.scene.models:
             return True
         entry = await asyncio.to_thread(self.models.entry, sha256)
+        return entry is not None and claims.session in entry.sessions
+
+    async def may_read_volume(self, claims: Claims, sha256: str) -> bool:
+        """Admins, and participants (not kicked) of a session whose scene shows the volume or
+        for which it was uploaded (as :meth:`may_read_model`)."""
+        if claims.is_admin:
+            return True
+        await self.role_in_session(claims, claims.session)  # raises when kicked
+        room = await self.room(claims.session)
+        if any(v.data == sha256 for v in scene_volumes(room.scene).values()):
+            return True
+        entry = await asyncio.to_thread(self.volumes.entry, sha256)
         return entry is not None and claims.session in entry.sessions
 
     @contextlib.asynccontextmanager

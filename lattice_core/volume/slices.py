@@ -121,35 +121,90 @@ def extract_slice(
     if not (np.isfinite(center) and np.isfinite(width) and width > 0):
         raise VolumeError(f"window=({center}, {width}) needs a finite center and a width > 0")
 
-    u, v = [a for a in range(3) if a != axis]
+    placement, flip = _placement(volume.affine, volume.shape, axis, index)
     values = np.take(np.asarray(volume.data), index, axis=axis).T  # rows along v, columns along u
-    origin_ijk = np.zeros(3)
-    origin_ijk[axis] = index
-    row_step = np.zeros(3)
-    row_step[v] = 1.0
-    flip = axis != 2 and float(volume.affine[2, v]) > 0
     if flip:
         values = values[::-1]
-        origin_ijk[v] = volume.shape[v] - 1
-        row_step[v] = -1.0
-    col_step = np.zeros(3)
-    col_step[u] = 1.0
-    placement = np.eye(4)
-    placement[:3, 0] = volume.affine[:3, :3] @ col_step
-    placement[:3, 1] = volume.affine[:3, :3] @ row_step
-    placement[:3, 2] = unit
-    placement[:3, 3] = volume.index_to_world(origin_ijk[None])[0]
     height, width_px = values.shape
     pixel_corners = np.array(
         [[-0.5, -0.5], [width_px - 0.5, -0.5], [width_px - 0.5, height - 0.5], [-0.5, height - 0.5]]
     )
     corners = pixel_corners @ placement[:3, :2].T + placement[:3, 3]
-    scaled = (values.astype(np.float64) - (center - width / 2)) / width
-    pixels = np.clip(np.rint(scaled * 255), 0, 255).astype(np.uint8)
+    pixels = window_pixels(values, center, width)
     position = float(placement[:3, 3] @ unit)
     return SliceImage(
         pixels, values, axis, index, position, (float(center), float(width)), placement, corners
     )
+
+
+def _placement(
+    affine: np.ndarray, shape: tuple[int, int, int], axis: int, index: int
+) -> tuple[np.ndarray, bool]:
+    """(pixel_to_world, flipped) of slice ``index`` along index ``axis``; see
+    :func:`slice_placement`."""
+    u, v = [a for a in range(3) if a != axis]
+    origin_ijk = np.zeros(3)
+    origin_ijk[axis] = index
+    row_step = np.zeros(3)
+    row_step[v] = 1.0
+    flip = axis != 2 and float(affine[2, v]) > 0
+    if flip:
+        origin_ijk[v] = shape[v] - 1
+        row_step[v] = -1.0
+    col_step = np.zeros(3)
+    col_step[u] = 1.0
+    step = affine[:3, axis]
+    placement = np.eye(4)
+    placement[:3, 0] = affine[:3, :3] @ col_step
+    placement[:3, 1] = affine[:3, :3] @ row_step
+    placement[:3, 2] = step / np.linalg.norm(step)
+    placement[:3, 3] = affine[:3, :3] @ origin_ijk + affine[:3, 3]
+    return placement, flip
+
+
+def slice_placement(
+    affine: np.ndarray, shape: tuple[int, int, int], axis: int, index: int
+) -> np.ndarray:
+    """(4, 4) map from ``(column, row, 0, 1)`` at pixel centres of a slice image to world mm.
+
+    The image of slice ``index`` along index axis ``axis`` (0, 1, 2) has its columns along the
+    first other index axis ``u`` and its rows along the second, ``v``; the rows run backwards
+    (the image is flipped vertically) when ``axis`` is not 2 and index axis ``v`` points to
+    world +z, so that superior is up in coronal and sagittal images. The third column is the
+    unit plane normal (along +axis). Clients placing a slice image in 3D follow the same rule
+    (docs/protocol.md, section 14).
+
+    Args:
+        affine: (4, 4) index -> world matrix of the volume.
+        shape: (I, J, K) samples of the volume.
+        axis: index axis normal to the slice; index: slice index along it.
+    """
+    return _placement(np.asarray(affine, dtype=np.float64), shape, axis, index)[0]
+
+
+def window_pixels(values: np.ndarray, level: float, width: float) -> np.ndarray:
+    """Samples mapped to 8-bit grey by a window: ``level - width / 2`` and below is 0,
+    ``level + width / 2`` and above 255, linear (rounded) in between."""
+    scaled = (values.astype(np.float64) - (level - width / 2)) / width
+    return np.clip(np.rint(scaled * 255), 0, 255).astype(np.uint8)
+
+
+def anatomical_axes(affine: np.ndarray) -> tuple[int, int, int]:
+    """The index axes (0, 1, 2) closest to world z, y and x: the axes the axial, coronal and
+    sagittal slices of the volume are normal to (in LPS and RAS, z is superior, y anterior or
+    posterior, x left or right).
+
+    Each world axis takes the index axis whose unit direction is most along it, the largest
+    cosines first, so an oblique volume still gets three distinct axes.
+    """
+    directions = np.asarray(affine, dtype=np.float64)[:3, :3]
+    cosines = np.abs(directions / np.linalg.norm(directions, axis=0))  # [world, index]
+    chosen: dict[int, int] = {}
+    for flat in np.argsort(-cosines, axis=None, kind="stable"):
+        world, index = divmod(int(flat), 3)
+        if world not in chosen and index not in chosen.values():
+            chosen[world] = index
+    return chosen[2], chosen[1], chosen[0]
 
 
 def write_slice_png(image: SliceImage, path: str | Path, volume: Volume) -> tuple[Path, Path]:
