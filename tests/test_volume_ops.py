@@ -272,3 +272,26 @@ def _affine(directions, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
 def test_anatomical_axes_follow_the_directions(directions, expected):
     assert anatomical_axes(_affine(directions, (0.5, 0.7, 3.0))) == expected
     assert sorted(anatomical_axes(_affine(directions))) == [0, 1, 2]
+
+
+def test_the_core_still_reproduces_the_frozen_volume_vectors():
+    """tests/golden/v1/parts/volumes.json, which the browser's port is checked against."""
+    import json
+    from pathlib import Path
+
+    import msgpack
+
+    from lattice_core.volume.slices import slice_placement
+
+    golden = json.loads(
+        (Path(__file__).parent / "golden" / "v1" / "parts" / "volumes.json").read_text()
+    )
+    scene = EMPTY_SCENE
+    for k, step in enumerate(golden["steps"]):
+        record = msgpack.unpackb(bytes.fromhex(step["record"]), raw=False)
+        scene = apply(scene, record)
+        assert scene_hash(scene) == step["hash"], f"after record {k} ({record['type']})"
+    assert encode_scene(scene).hex() == golden["snapshot"]
+    for c in golden["placements"]:
+        got = slice_placement(np.reshape(c["affine"], (4, 4)), c["shape"], c["axis"], c["index"])
+        np.testing.assert_allclose(got.ravel(), c["pixel_to_world"], rtol=0, atol=1e-12)

@@ -125,11 +125,7 @@ def extract_slice(
     values = np.take(np.asarray(volume.data), index, axis=axis).T  # rows along v, columns along u
     if flip:
         values = values[::-1]
-    height, width_px = values.shape
-    pixel_corners = np.array(
-        [[-0.5, -0.5], [width_px - 0.5, -0.5], [width_px - 0.5, height - 0.5], [-0.5, height - 0.5]]
-    )
-    corners = pixel_corners @ placement[:3, :2].T + placement[:3, 3]
+    corners = image_corners(placement, values.shape[1], values.shape[0])
     pixels = window_pixels(values, center, width)
     position = float(placement[:3, 3] @ unit)
     return SliceImage(
@@ -180,6 +176,15 @@ def slice_placement(
         axis: index axis normal to the slice; index: slice index along it.
     """
     return _placement(np.asarray(affine, dtype=np.float64), shape, axis, index)[0]
+
+
+def image_corners(placement: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(4, 3) world mm of the outer corners of a ``width`` x ``height`` slice image placed by
+    ``placement`` (:func:`slice_placement`): top-left, top-right, bottom-right, bottom-left,
+    half a pixel beyond the corner pixels' centres."""
+    w, h = width - 0.5, height - 0.5
+    pixels = np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]])
+    return pixels @ placement[:3, :2].T + placement[:3, 3]
 
 
 def window_pixels(values: np.ndarray, level: float, width: float) -> np.ndarray:

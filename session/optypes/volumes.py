@@ -65,7 +65,8 @@ class SceneVolume:
 
     data: sha256 of the stored voxels. shape: (I, J, K) samples. affine: row-major 4x4 index ->
     world (mm). index_axes: the index axis (0, 1, 2) each of AXES is normal to. presets:
-    ((name, (window, level)), ...) sorted by name. slices: axis name -> Slice.
+    ((name, (window, level)), ...) sorted by name. default_window: (window, level) the volume
+    came with. slices: axis name -> Slice.
     """
 
     data: str
@@ -75,6 +76,7 @@ class SceneVolume:
     index_axes: tuple[int, int, int]
     modality: str
     presets: tuple[tuple[str, tuple[float, float]], ...]
+    default_window: tuple[float, float]
     slices: Mapping[str, Slice]
 
     def index_axis(self, axis: str) -> int:
@@ -90,6 +92,7 @@ class SceneVolume:
             self.index_axes,
             self.modality,
             self.presets,
+            self.default_window,
             slices,
         )
 
@@ -236,6 +239,7 @@ def _add(scene: Scene, op: Mapping) -> Scene:
         info["index_axes"],
         info["modality"],
         presets,
+        info["window"],
         slices,
     )
     return _with_volume(scene, volume_id, volume)
@@ -311,6 +315,7 @@ def _to_wire(table: Mapping[str, SceneVolume]) -> dict:
         k: {
             "affine": list(v.affine),
             "data": v.data,
+            "default_window": list(v.default_window),
             "index_axes": list(v.index_axes),
             "modality": v.modality,
             "name": v.name,
@@ -343,6 +348,7 @@ def _from_wire(wire: Mapping) -> dict[str, SceneVolume]:
             tuple(int(a) for a in v["index_axes"]),
             v["modality"],
             tuple((name, (float(w), float(lv))) for name, (w, lv) in presets),
+            (float(v["default_window"][0]), float(v["default_window"][1])),
             slices,
         )
     return out

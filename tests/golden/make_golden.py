@@ -11,7 +11,9 @@ Four kinds, each written only where it is missing (a kind's files go together):
   integers beyond 2**53 as strings, for JSON readers without 64-bit integers);
 - ``v1/surfaces/``: the surface zoo rounded and tessellated (layout below);
 - ``v1/scene/scene.json``: stamped server records of every op type (msgpack, hex) with the
-  scene hash after each one, and the final canonical scene bytes.
+  scene hash after each one, and the final canonical scene bytes;
+- ``v1/parts/NAME.json``: the same for the op types of a scene part added later (``volumes``:
+  also the placement of slice images, ``slice_placement``, for a few volume geometries).
 
 Layout of ``v1/surfaces/``::
 
@@ -404,6 +406,100 @@ def write_scene_golden(out: Path) -> list[dict]:
     return steps
 
 
+# -- scene parts ---------------------------------------------------------------------------------
+def _volume_ops() -> list[dict]:
+    """Ops of the ``volumes`` part: CT defaults and given presets, every slice and window op,
+    an oblique mirrored volume, removal back to an absent part."""
+    ct = {"shape": [64, 48, 30], "affine": [0.9, 0, 0, -30.5, 0, 0.9, 0, -22.25, 0, 0, 2.5, 7,
+                                            0, 0, 0, 1],
+          "index_axes": [2, 1, 0], "modality": "CT", "window": [400, 40]}  # fmt: skip
+    oblique = {"shape": [20, 30, 10], "affine": [0.8, 0.6, 0, 1, -0.6, 0.8, 0, 2, 0, 0, -3, 3,
+                                                 0, 0, 0, 1],
+               "index_axes": [2, 1, 0], "modality": "MR", "window": [1000.5, 250.25]}  # fmt: skip
+    data = "cd" * 32
+    return [
+        {"type": "participant.join", "participant": "p-host", "name": "Dr. Host", "role": "host"},
+        {
+            "type": "node.add",
+            "node": "skin",
+            "model": "ab" * 32,
+            "name": "Skin",
+            "model_info": {"n_vertices": 8, "n_edges": 12, "n_patches": 24},
+        },
+        {"type": "volume.add", "volume": "ct", "data": data, "name": "Head CT", "volume_info": ct},
+        {"type": "volume.slice", "volume": "ct", "axis": "axial", "index": 29, "shown": True},
+        {"type": "volume.slice", "volume": "ct", "axis": "coronal", "shown": True},
+        {"type": "volume.slice", "volume": "ct", "axis": "sagittal", "index": 0},
+        {"type": "volume.window", "volume": "ct", "window": 2000, "level": 500},
+        {"type": "volume.window", "volume": "ct", "window": 80.5, "level": -40, "axis": "axial"},
+        {
+            "type": "volume.add",
+            "volume": "mr",
+            "data": data,
+            "presets": {"t2": [900, 450.5], "a": [1, -1]},
+            "volume_info": oblique,
+        },
+        {"type": "volume.slice", "volume": "mr", "axis": "sagittal", "index": 19, "shown": True},
+        {"type": "volume.slice", "volume": "ct", "axis": "axial", "shown": False},
+        {"type": "volume.remove", "volume": "ct"},
+        {"type": "volume.remove", "volume": "mr"},
+        {"type": "volume.add", "volume": "ct2", "data": data, "volume_info": ct},
+    ]
+
+
+def _placements() -> list[dict]:
+    """``slice_placement`` of a few geometries (axis-aligned, flipped, oblique, mirrored) at
+    every index axis."""
+    from lattice_core.volume.slices import slice_placement
+
+    cases = [
+        ([[0.9, 0, 0, -30.5], [0, 0.9, 0, -22.25], [0, 0, 2.5, 7]], [64, 48, 30]),
+        ([[1, 0, 0, 0], [0, 0, -2, 10], [0, 3, 0, -5]], [10, 12, 14]),  # j down, k up: coronal
+        ([[0.8, 0.6, 0, 1], [-0.6, 0.8, 0, 2], [0, 0, -3, 3]], [20, 30, 10]),
+        ([[0, 0, 1.5, 4], [0.5, 0, 0, -1], [0, -0.5, 0.2, 0]], [7, 9, 11]),
+    ]
+    out = []
+    for rows, shape in cases:
+        affine = np.array([*rows, [0, 0, 0, 1]], dtype=float)
+        for axis in range(3):
+            for index in (0, shape[axis] - 1):
+                matrix = slice_placement(affine, tuple(shape), axis, index)
+                out.append({"affine": affine.ravel().tolist(), "shape": shape, "axis": axis,
+                            "index": index, "pixel_to_world": matrix.ravel().tolist()})  # fmt: skip
+    return out
+
+
+def write_part_golden(out: Path, name: str, bare_ops: list[dict], **extra) -> list[dict]:
+    """Stamped records of ``bare_ops`` with the scene hash after each, the final canonical scene
+    bytes and ``extra``, into ``out/NAME.json``. Server-derived fields written in a bare op are
+    taken as the server's stamp."""
+    import msgpack
+
+    from session import ops as ops_mod
+    from session.optype import OP_TYPES
+    from session.scene import EMPTY_SCENE, apply_validated, encode_scene, scene_hash
+
+    scene = EMPTY_SCENE
+    steps = []
+    ts = 2000.0
+    for seq, bare in enumerate(bare_ops, start=1):
+        ts += 0.125
+        bare = dict(bare)
+        derived = {k: bare.pop(k) for k in OP_TYPES[bare["type"]].server_fields if k in bare}
+        record = {**ops_mod.validate(bare, stamped=False), **derived}
+        by = ops_mod.SERVER_AUTHOR if record["type"].startswith("participant.") else "p-host"
+        record.update(seq=seq, ts=ts, by=by, client="c1", cseq=seq)
+        record = ops_mod.validate(record, stamped=True)
+        scene = apply_validated(scene, record)
+        steps.append(
+            {"record": msgpack.packb(record, use_bin_type=True).hex(), "hash": scene_hash(scene)}
+        )
+    golden = {"steps": steps, "snapshot": encode_scene(scene).hex(), **extra}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(golden, indent=0) + "\n")
+    return steps
+
+
 # -- more .lat streams ----------------------------------------------------------------------
 def lat_cases() -> dict[str, tuple[lc.LatticeMesh, dict]]:
     """Meshes and encode options covering every flag, on the golden models and a few extras."""
@@ -481,6 +577,13 @@ def main() -> int:
         ("more .lat streams", [OUT / "lat"], lambda: write_lat_golden(OUT / "lat")),
         ("surfaces", [OUT / "surfaces"], lambda: write_surface_golden(OUT / "surfaces")),
         ("scene", [OUT / "scene"], lambda: write_scene_golden(OUT / "scene")),
+        (
+            "scene part volumes",
+            [OUT / "parts" / "volumes.json"],
+            lambda: write_part_golden(
+                OUT / "parts", "volumes", _volume_ops(), placements=_placements()
+            ),
+        ),
     ]
     for label, targets, write in kinds:
         there = [t for t in targets if t.exists()]

@@ -4,6 +4,7 @@
 
 import { Vector3 } from "three";
 
+import { AXES, volumesOf } from "./optypes/volumes.js";
 import { playbackPosition, sceneHash, trackDuration } from "./scene.js";
 import { matrixFromRows } from "./viewer.js";
 
@@ -50,6 +51,14 @@ export function makeApi(app) {
           fov: app.viewer.camera.fov,
         },
         follow: app.state.follow,
+        volumes: live ? [...volumesOf(live)].map(([k, v]) => ({
+          id: k,
+          name: v.name,
+          shape: v.shape,
+          spacing: [0, 1, 2].map((c) => Math.hypot(v.affine[c], v.affine[4 + c], v.affine[8 + c])),
+          presets: Object.fromEntries(v.presets),
+          slices: Object.fromEntries(AXES.map((axis) => [axis, { ...v.slices[axis], loaded: app.slices.loaded(k, axis) }])),
+        })) : [],
       };
     },
     sceneHash: () => (app.scene ? sceneHash(app.scene) : null),
@@ -80,6 +89,18 @@ export function makeApi(app) {
     seek: (position) => app.submit({ type: "playback.seek", position }),
     /** @param {number} rate */
     setRate: (rate) => app.submit({ type: "playback.rate", rate }),
+    /**
+     * Show a volume's slice plane of an anatomical axis at a slice index.
+     * @param {string} volume @param {string} axis axial, coronal or sagittal @param {number} index
+     */
+    showSlice: (volume, axis, index) => app.submit({ type: "volume.slice", volume, axis, index, shown: true }),
+    /** @param {string} volume @param {string} axis */
+    hideSlice: (volume, axis) => app.submit({ type: "volume.slice", volume, axis, shown: false }),
+    /**
+     * The grey window of a volume's slices: width and level (centre) in volume units.
+     * @param {string} volume @param {number} window @param {number} level
+     */
+    setWindow: (volume, window, level) => app.submit({ type: "volume.window", volume, window, level }),
     /** @param {number} n tessellation number, 1..64 (turns the automatic level of detail off) */
     setTessellation(n) {
       if (!Number.isInteger(n) || n < 1 || n > 64) throw new RangeError(`n=${n} is not an integer in 1..64`);
@@ -148,6 +169,7 @@ export function makeApi(app) {
      * @param {number[]} eye @param {number[]} target
      */
     lookAt(eye, target) {
+      app.viewer.framed = true; // models that load later keep this view
       app.viewer.camera.position.fromArray(eye);
       app.viewer.orbit.target.fromArray(target);
       app.viewer.orbit.update();

@@ -5,6 +5,7 @@
 //   detail.js     the level of detail (automatic or set by hand) and its controls
 //   overlays.js   pins, pointers and incision lines on the surfaces
 //   ephemeral.js  the ephemeral lane: pointers, drags, the presenter's camera, follow
+//   slices.js     the volumes' slice planes, textured quads at their world position
 //   replay.js     a replay session's recording, shown at the shared transport's position
 //   panels.js     the side panel's sections (panels/*.js)
 //   input.js      the canvas: clicks that pin or draw, the pointer others see
@@ -20,8 +21,10 @@ import { userMessage } from "./errors.js";
 import { wireCanvas } from "./input.js";
 import { Overlays } from "./overlays.js";
 import { Panels } from "./panels.js";
+import "./optypes/index.js"; // registers the scene parts and their op types
 import { Replay } from "./replay.js";
 import { nodeMatrix, playbackPosition, sceneHash, segmentAt, trackDuration } from "./scene.js";
+import { SlicePlanes } from "./slices.js";
 import { Surfaces } from "./surfaces.js";
 import { $, throttle, toast } from "./ui.js";
 import { Viewer, matrixFromRows } from "./viewer.js";
@@ -64,6 +67,7 @@ export class App {
     // welcome the server then sends) overlaps the WebGL set-up (100-200 ms under software GL).
     // No socket event reaches the page before this constructor returns.
     this.viewer = new Viewer($("view"));
+    this.slices = new SlicePlanes(this);
     /** Overlays and panels are due at the next frame (set by requestRefresh). */
     this.stale = false;
     this.viewer.onFrame = () => {
@@ -128,6 +132,7 @@ export class App {
   onScene(scene, changed) {
     for (const record of changed ?? []) this.eph.committed(record);
     if (!this.replay) this.surfaces.show(scene);
+    this.slices.update();
     this.refreshAll();
   }
 

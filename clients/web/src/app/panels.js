@@ -10,6 +10,7 @@ import { marksPanel } from "./panels/marks.js";
 import { modelsPanel } from "./panels/models.js";
 import { peoplePanel } from "./panels/people.js";
 import { playbackPanel } from "./panels/playback.js";
+import { volumesPanel } from "./panels/volumes.js";
 import { mayEdit, mayStage } from "./permissions.js";
 import { $, enableControls } from "./ui.js";
 
@@ -22,7 +23,7 @@ import { $, enableControls } from "./ui.js";
  */
 
 /** @type {PanelFactory[]} in the order of index.html */
-const PANELS = [modelsPanel, playbackPanel, marksPanel, peoplePanel, chatPanel];
+const PANELS = [modelsPanel, volumesPanel, playbackPanel, marksPanel, peoplePanel, chatPanel];
 
 export class Panels {
   /** @param {App} app */

@@ -42,6 +42,13 @@ const MAX_LEAD = 60.0;
  * @property {ChatMessage[]} chat
  * @property {number} chatTotal
  * @property {Map<string, Participant>} participants
+ * @property {Map<string, any>} parts  registered parts (scene state of later op types), by
+ *   wire key; a part is absent while empty
+ * @typedef {object} ScenePart  a piece of scene state beyond the core fields (registerPart)
+ * @property {string} key  its key in the canonical encoding
+ * @property {Record<string, (scene: Scene, op: any) => void>} handlers  its op types
+ * @property {(value: any) => any} toWire  value -> canonical structure (F64 for floats)
+ * @property {(wire: any) => any} fromWire  decoded wire structure -> value
  */
 
 /** An op that does not fit the scene; nothing was changed. */
@@ -69,6 +76,7 @@ export function emptyScene() {
     chat: [],
     chatTotal: 0,
     participants: new Map(),
+    parts: new Map(),
   };
 }
 
@@ -327,6 +335,23 @@ const HANDLERS = {
   },
 };
 
+/** @type {Map<string, ScenePart>} */
+const PARTS = new Map();
+
+/**
+ * Register a part and its op types (session/state.py register_part and the op registry; a
+ * module of optypes/ does this once, when imported).
+ * @param {ScenePart} part
+ */
+export function registerPart(part) {
+  if (PARTS.has(part.key)) throw new Error(`scene part ${part.key} is already registered`);
+  for (const type of Object.keys(part.handlers)) {
+    if (HANDLERS[type]) throw new Error(`op type ${type} is already registered`);
+  }
+  PARTS.set(part.key, part);
+  Object.assign(HANDLERS, part.handlers);
+}
+
 /**
  * @param {number[]} indices
  * @param {number} count
@@ -353,7 +378,7 @@ export function applyOp(scene, op) {
 // -- canonical encoding ----------------------------------------------------------------------
 
 /** A number that the canonical encoding writes as float64 even when it is integral. */
-class F64 {
+export class F64 {
   /** @param {number} x */
   constructor(x) {
     this.x = x;
@@ -361,7 +386,7 @@ class F64 {
 }
 
 /** @param {number[]} xs */
-const floats = (xs) => xs.map((x) => new F64(x));
+export const floats = (xs) => xs.map((x) => new F64(x));
 
 /**
  * msgpack of a wire value with Python msgpack's choices: shortest ints, float64 for F64,
@@ -491,6 +516,9 @@ export function encodeScene(scene) {
     tracks: object(scene.tracks, (t) => ({ node: t.node, poses: t.poses.map(floats), times: floats(t.times) })),
     v: SCENE_VERSION,
   };
+  for (const [key, value] of scene.parts) {
+    /** @type {any} */ (wire)[key] = /** @type {ScenePart} */ (PARTS.get(key)).toWire(value);
+  }
   /** @type {number[]} */
   const out = [];
   pack(out, wire);
@@ -504,6 +532,9 @@ export function encodeScene(scene) {
 export function sceneHash(scene) {
   return sha256Hex(encodeScene(scene));
 }
+
+const CORE_KEYS = new Set(["annotations", "chat", "chat_total", "incisions", "models", "nodes",
+  "participants", "playback", "tracks", "v"]);
 
 /**
  * A scene from its decoded canonical wire form (a snapshot's `scene`).
@@ -560,6 +591,13 @@ export function sceneFromWire(wire) {
     part = "participants";
     for (const [k, p] of Object.entries(wire.participants)) {
       scene.participants.set(k, { name: p.name, role: p.role, online: p.online, kicked: p.kicked });
+    }
+    for (const key of Object.keys(wire)) {
+      if (CORE_KEYS.has(key)) continue;
+      part = `part ${key}`;
+      const registered = PARTS.get(key);
+      if (!registered) throw new Error("this client has no such scene part");
+      scene.parts.set(key, registered.fromWire(wire[key]));
     }
   } catch (err) {
     throw new Error(`scene ${part} is malformed: ${err}`);

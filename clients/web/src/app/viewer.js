@@ -72,6 +72,8 @@ export class Viewer {
       this.render();
       this.onCamera?.();
     });
+    // Once the user turns the camera, models that load later no longer re-frame the view.
+    this.orbit.addEventListener("start", () => (this.framed = true));
     this.gizmo = new TransformControls(this.camera, canvas);
     this.gizmo.addEventListener("dragging-changed", (e) => {
       this.orbit.enabled = !e.value;
@@ -392,7 +394,8 @@ export class Viewer {
     this.render();
   }
 
-  /** Frame the camera on everything shown, once, when the first model arrives. */
+  /** Frame the camera on every model shown, from the front (world -y, the face in LPS) and a
+   * little above; the page calls it as models arrive until the user moves the camera. */
   frameAll() {
     const box = new THREE.Box3();
     for (const view of this.nodes.values()) box.expandByObject(view.group);
@@ -406,6 +409,5 @@ export class Viewer {
     this.camera.far = distance * 100;
     this.camera.updateProjectionMatrix();
     this.orbit.update();
-    this.framed = true;
   }
 }
