@@ -4,7 +4,8 @@ The viewer is a :class:`clients.client.SessionClient` plus a renderer. Each node
 tessellated locally at ``--n`` with its lattice edits, placed by its world matrix (parents,
 transform, and the tracks' poses at the shared playback position in server time, using the
 clock offset measured by ping). Annotations are labels at their surface anchors, incisions are
-polylines through theirs.
+polylines through theirs. The volumes' shown slice planes are their images (clients.slices) on
+quads at their world position.
 
 ``--screenshot`` connects, renders one frame offscreen and writes the PNG. Without it, an
 interactive window follows the session until it is closed (the client runs on a background
@@ -18,11 +19,13 @@ import asyncio
 import os
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from clients.client import SessionClient, edited_mesh
+from clients.slices import ShownSlice, SliceFetcher
 from session.scene import Scene
 from session.timeline import node_matrix
 
@@ -68,11 +71,21 @@ class SceneView:
         self._nodes: dict[str, tuple[object, object]] = {}  # id -> (TriangleMesh, actor)
         self._overlay: list = []
         self._overlay_key: tuple | None = None
+        self._slices: dict[tuple[str, str], tuple[str, object]] = {}  # -> (url, actor)
 
-    def update(self, scene: Scene, meshes: dict, bases: dict, server_time: float) -> None:
+    def update(
+        self,
+        scene: Scene,
+        meshes: dict,
+        bases: dict,
+        server_time: float,
+        slices: Sequence[ShownSlice] = (),
+    ) -> None:
         """Sync actors: ``meshes`` node id -> TriangleMesh, ``bases`` node id -> edited
-        LatticeMesh (for anchors)."""
+        LatticeMesh (for anchors), ``slices`` the shown planes with their pixels."""
         import pyvista as pv
+
+        self._update_slices(slices)
 
         for node_id in list(self._nodes):
             if node_id not in scene.nodes:
@@ -105,6 +118,27 @@ class SceneView:
         if key != self._overlay_key:
             self._overlay_key = key
             self._draw_overlay(scene, bases, server_time)
+
+    def _update_slices(self, slices) -> None:
+        """One textured quad per shown plane; a plane whose image changed gets a new one."""
+        import pyvista as pv
+
+        wanted = {(s.volume, s.axis): s for s in slices if s.pixels is not None}
+        for key in list(self._slices):
+            if key not in wanted or wanted[key].url != self._slices[key][0]:
+                self.plotter.remove_actor(self._slices.pop(key)[1])
+        for key, shown in wanted.items():
+            if key in self._slices:
+                continue
+            quad = pv.PolyData(np.asarray(shown.corners), np.array([4, 0, 1, 2, 3]))
+            # The image's top-left pixel is corner 0; texture rows run bottom-up.
+            quad.active_texture_coordinates = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)
+            rgb = np.repeat(shown.pixels[::-1, :, None], 3, axis=2)
+            texture = pv.Texture(np.ascontiguousarray(rgb))
+            actor = self.plotter.add_mesh(
+                quad, texture=texture, lighting=False, name=f"slice:{key[0]}:{key[1]}"
+            )
+            self._slices[key] = (shown.url, actor)
 
     def _draw_overlay(self, scene: Scene, bases: dict, server_time: float) -> None:
         import pyvista as pv
@@ -169,10 +203,11 @@ async def screenshot(
         await client.connect()
         await client.sync_clock()
         meshes, bases = await _gather(client)
+        slices = await SliceFetcher(client).fetch(client.scene)
         plotter = pv.Plotter(off_screen=True, window_size=list(size))
         plotter.set_background("#20242c")
         view = SceneView(plotter)
-        view.update(client.scene, meshes, bases, client.server_now())
+        view.update(client.scene, meshes, bases, client.server_now(), slices)
         plotter.view_isometric()
         plotter.reset_camera()
         path = Path(out)
@@ -200,8 +235,10 @@ def _interactive(url: str, token: str | None, n: int, size: tuple[int, int]) -> 
     plotter = pv.Plotter(window_size=list(size), title=f"lattice view: {client.session}")
     plotter.set_background("#20242c")
     view = SceneView(plotter)
+    fetcher = SliceFetcher(client)
     meshes, bases = call(_gather(client))
-    view.update(client.scene, meshes, bases, client.server_now())
+    slices = call(fetcher.fetch(client.scene))
+    view.update(client.scene, meshes, bases, client.server_now(), slices)
     plotter.show(interactive_update=True, auto_close=False)
     seen = client.scene
     try:
@@ -209,8 +246,9 @@ def _interactive(url: str, token: str | None, n: int, size: tuple[int, int]) -> 
             scene = client.scene  # an immutable value: safe to read from this thread
             if scene is not seen:
                 meshes, bases = call(_gather(client))
+                slices = call(fetcher.fetch(scene))
                 seen = scene
-            view.update(scene, meshes, bases, client.server_now())
+            view.update(scene, meshes, bases, client.server_now(), slices)
             plotter.update()
             time.sleep(FRAME_INTERVAL)
     finally:
