@@ -122,7 +122,8 @@ def extract_slice(
         raise VolumeError(f"window=({center}, {width}) needs a finite center and a width > 0")
 
     placement, flip = _placement(volume.affine, volume.shape, axis, index)
-    values = np.take(np.asarray(volume.data), index, axis=axis).T  # rows along v, columns along u
+    # A view (np.take would copy the whole volume first); rows along v, columns along u.
+    values = np.asarray(volume.data)[(slice(None),) * axis + (index,)].T
     if flip:
         values = values[::-1]
     corners = image_corners(placement, values.shape[1], values.shape[0])
