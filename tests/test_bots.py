@@ -105,6 +105,21 @@ async def test_conference_converges_with_sane_metrics(server):
 
 
 @pytest.mark.asyncio
+async def test_slices_reach_every_bot_with_their_images(server):
+    report = (await run(config(server, "slices", 5, 2.0, options={"slice_hz": 5.0}))).report
+    assert report["passed"], report["failures"]
+    assert report["converged"] is True and report["errors"] == 0 and report["gaps"] == 0
+    slices = report["slices"]
+    assert slices["moves"] >= 5 and 0 < slices["image_bytes"] < 200_000
+    # Every move reached the four other bots, and each of them downloaded its image.
+    assert slices["images"] == 4 * slices["moves"], slices
+    assert report["op_fanout_ms"]["count"] >= 4 * slices["moves"]
+    image = report["slice_image_ms"]
+    assert image["count"] == slices["images"] and image["max"] < 5_000, image
+    assert image["p50"] >= report["op_fanout_ms"]["p50"]  # the image follows the op
+
+
+@pytest.mark.asyncio
 async def test_join_storm_over_sessions(server):
     report = (await run(config(server, "join-storm", 8, 1.0, sessions=2))).report
     assert_sane(report, 8)

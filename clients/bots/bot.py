@@ -52,6 +52,9 @@ class Options:
     storm_at: fraction of the load phase at which reconnect-storm cuts every connection.
     settle_timeout: seconds to wait at the end for acks and for every mirror to catch up.
     catchup_timeout: extra seconds the slow reader gets to converge at the end.
+    slice_hz: slice-plane moves per second of the slices scenario's presenter (every tenth
+        one a window change).
+    slice_pixels: in-plane samples of that scenario's volume (the head phantom, square slices).
     """
 
     drag_hz: float = 30.0
@@ -69,6 +72,8 @@ class Options:
     storm_at: float = 1 / 3
     settle_timeout: float = 30.0
     catchup_timeout: float = 60.0
+    slice_hz: float = 4.0
+    slice_pixels: int = 256
 
     def __post_init__(self) -> None:
         checks = (
@@ -87,6 +92,8 @@ class Options:
             ("storm_at", 0 < self.storm_at < 1),
             ("settle_timeout", self.settle_timeout > 0),
             ("catchup_timeout", self.catchup_timeout > 0),
+            ("slice_hz", self.slice_hz > 0),
+            ("slice_pixels", 8 <= self.slice_pixels <= 1024),
         )
         for name, ok in checks:
             if not ok:

@@ -37,6 +37,8 @@ _OPTION_FLAGS = (
     ("--join-concurrency", int, "joins in flight at once (default 50)"),
     ("--settle-timeout", float, "seconds to wait for acks and convergence (default 30)"),
     ("--catchup-timeout", float, "extra seconds the slow reader gets to converge (default 60)"),
+    ("--slice-hz", float, "slice moves per second of the slices scenario's presenter (def. 4)"),
+    ("--slice-pixels", int, "in-plane samples of the slices scenario's volume (default 256)"),
 )
 
 

@@ -28,14 +28,15 @@ def build_report(
     (ephemeral frames, sender's send to each other bot's receive), ``op_fanout_ms`` (durable
     ops, the same), ``ack_ms``, ``join_ms``, ``resume_ms``, ``loop_lag_ms`` (how late the
     bots' event loop ran; high values mean the bots, not the server, added latency), and any
-    other recorded histogram (``slow_fanout_ms``). ``bot_timeline`` has, per bot process, the
-    worst loop lag of each second of the load phase and its collector pauses (``[s, generation,
-    ms]``), and ``bot_cpu_timeline`` the bot processes' CPU over the load phase (``[s, %]``), to
-    place an outlier in time. ``phases`` holds the histograms recorded
-    per scenario phase. ``converged`` is True when every bot's scene hash equals the server's
-    (None against a relay); ``passed`` is False when it is not, or when a bot saw a gap, a
-    duplicate or an unexpected error, when a reconnect-storm bot did not resume, or when an
-    abuse probe got the wrong answer; ``failures`` says which.
+    other recorded histogram (``slow_fanout_ms``, the slices scenario's ``slice_image_ms``:
+    a plane's move to its image at each bot, with ``slices``: moves, images, largest image).
+    ``bot_timeline`` has, per bot process, the worst loop lag of each second of the load phase
+    and its collector pauses (``[s, generation, ms]``), and ``bot_cpu_timeline`` the bot
+    processes' CPU over the load phase (``[s, %]``), to place an outlier in time. ``phases``
+    holds the histograms recorded per scenario phase. ``converged`` is True when every bot's
+    scene hash equals the server's (None against a relay); ``passed`` is False when it is
+    not, or when a bot saw a gap, a duplicate or an unexpected error, when a reconnect-storm
+    bot did not resume, or when an abuse probe got the wrong answer; ``failures`` says which.
     """
     total = {
         key: sum(r[key] for r in results)
@@ -178,6 +179,13 @@ def _scenario_sections(
         report["storm"] = storm
         if storm["resumed"] < storm["bots"]:
             failures.append(f"only {storm['resumed']} of {storm['bots']} bots resumed")
+    sliced = [s["slices"] for s in sessions.values() if "slices" in s]
+    if sliced:
+        total = {k: sum(s[k] for s in sliced) for k in ("moves", "images")}
+        total["image_bytes"] = max(s["image_bytes"] for s in sliced)
+        report["slices"] = total
+        if total["moves"] and not total["images"]:
+            failures.append(f"{total['moves']} slice moves, and no image arrived")
     for session, s in sorted(sessions.items()):
         if "abuse" in s:
             report["abuse"] = s["abuse"]

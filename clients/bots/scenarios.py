@@ -13,14 +13,22 @@ Behaviours (each a loop, cancelled when the load phase ends):
   one of its own annotations (at most :data:`KEEP_ANNOTATIONS` alive), or a chat message;
 - sculptor: ``lattice.move`` of ``sculpt_vertices`` control vertices at ``sculpt_hz``;
 - viewers only watch. The slow reader sends a pointer every second, as a participant does.
+- slices (the ``slices`` scenario): the presenter moves a CT volume's axial plane at
+  ``slice_hz``, and every other bot downloads the image of each move, as a browser does.
 """
 
 from __future__ import annotations
 
 import asyncio
+import io
 import math
+import tempfile
 from collections import deque
 from collections.abc import Awaitable, Callable
+from functools import cache
+from pathlib import Path
+
+import aiohttp
 
 from clients.bots.abuse import run_probes
 from clients.bots.bot import Bot, SessionRun
@@ -386,6 +394,112 @@ async def abuse(run: SessionRun) -> None:
         run.metrics.phase = None
 
 
+# -- slices -----------------------------------------------------------------------------------
+
+SLICE_VOLUME = "ct"
+SLICE_DEPTH = 48  # axial slices of the slices scenario's volume
+
+
+@cache
+def _phantom_nrrd(pixels: int) -> bytes:
+    """The head phantom (CT, HU) of ``pixels`` x ``pixels`` x SLICE_DEPTH samples as NRRD."""
+    from lattice_core.volume import head_phantom, write_nrrd
+
+    volume, _ = head_phantom((pixels, pixels, SLICE_DEPTH), seed=11)
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "head.nrrd"
+        write_nrrd(path, volume)
+        return path.read_bytes()
+
+
+async def _attach_volume(run: SessionRun, presenter: Bot) -> int:
+    """Upload the phantom and add it to the session as the presenter's volume (retrying while
+    the server's jobs are busy); returns the seq of the ``volume.add``."""
+    data = await asyncio.to_thread(_phantom_nrrd, run.options.slice_pixels)
+    token = await run.minter.token(run.session, "host", f"uploader-{run.index}", "uploader")
+    url = f"{run.url.rstrip('/')}/api/volumes?format=nrrd&modality=CT&volume={SLICE_VOLUME}&wait=1"
+    headers = {"Authorization": f"Bearer {token}"}
+    async with aiohttp.ClientSession() as http:
+        for _ in range(120):
+            async with http.post(url, data=io.BytesIO(data), headers=headers) as resp:
+                body = await resp.json()
+                if resp.status == 201:
+                    return body["seq"]
+                if resp.status != 429:
+                    raise RuntimeError(f"uploading the slices volume: {resp.status} {body}")
+            await asyncio.sleep(1.0)
+    raise RuntimeError("uploading the slices volume: the server stayed busy")
+
+
+def _watch_slices(run: SessionRun, bot: Bot, stats: dict) -> None:
+    """Download the image of every move of the axial plane; ``slice_image`` is the time from
+    the move's send (at the presenter) to its image here."""
+    from clients.slices import shown_slices
+
+    def on_op(record: dict, scene) -> None:
+        if not record["type"].startswith("volume."):
+            return
+        sent = run.sent.get((record.get("client"), record.get("cseq")))
+        planes = [p for p in shown_slices(scene) if p.axis == "axial"]
+        if sent is None or not planes:
+            return
+
+        async def fetch() -> None:
+            try:
+                data = await bot.client.download(planes[0].url)
+            except aiohttp.ClientError as exc:
+                bot.metrics.error(f"slice_{type(exc).__name__}")
+                return
+            bot.metrics.record("slice_image", CLOCK.now() - sent)
+            stats["images"] += 1
+            stats["image_bytes"] = max(stats["image_bytes"], len(data))
+
+        run.spawn(fetch(), background=True)
+
+    bot.client.on("op", on_op)
+
+
+async def move_slices(bot: Bot, hz: float, stats: dict) -> None:
+    """The axial plane up and down through the volume at ``hz`` moves a second; every tenth
+    move changes the window instead (soft tissue and bone in turn)."""
+    count = SLICE_DEPTH
+    k = 0
+    windows = ((400.0, 40.0), (2000.0, 500.0))
+    while True:
+        await asyncio.sleep(1.0 / hz)
+        k += 1
+        if k % 10 == 0:
+            window, level = windows[(k // 10) % 2]
+            op = {"type": "volume.window", "volume": SLICE_VOLUME, "window": window, "level": level}
+        else:
+            index = abs((k % (2 * count - 2)) - (count - 1))
+            op = {"type": "volume.slice", "volume": SLICE_VOLUME, "axis": "axial", "index": index}
+        if bot.send_op(op) is not None:
+            stats["moves"] += 1
+
+
+async def slices(run: SessionRun) -> None:
+    """A CT conference: the presenter adds a volume (the head phantom, ``slice_pixels`` square,
+    uploaded and parsed by the server before the load phase), shows its axial plane and moves
+    it at ``slice_hz``; every other bot downloads each new image. Reports the moves' fan-out
+    (``op_fanout``) and ``slice_image``: from a move's send to its image at each bot."""
+    roles = ["presenter"] + ["viewer"] * (run.size - 1)
+    bots = await run.join_all(roles)
+    presenter = next(b for b in bots if b.role == "presenter")
+    await _attach_volume(run, presenter)
+    show = {"type": "volume.slice", "volume": SLICE_VOLUME, "axis": "axial", "shown": True}
+    seq = await presenter.client.submit(show)
+    await asyncio.gather(*(b.client.wait_seq(seq) for b in bots))
+    stats = {"moves": 0, "images": 0, "image_bytes": 0}
+    run.report["slices"] = stats
+    for bot in bots:
+        if bot is not presenter:
+            _watch_slices(run, bot, stats)
+    await run.begin()
+    run.spawn(move_slices(presenter, run.options.slice_hz, stats))
+    await run.end()
+
+
 #: Shortest time the abuse scenario's ``@probing`` phase stays open (s).
 MIN_PROBING_S = 0.5
 
@@ -401,4 +515,5 @@ SCENARIOS: dict[str, Scenario] = {
     "reconnect-storm": reconnect_storm,
     "slow-reader": slow_reader,
     "abuse": abuse,
+    "slices": slices,
 }
