@@ -1,6 +1,6 @@
 # lattice-session developer entry points. Everything runs from .venv/bin; nothing is activated.
 #   make test    venv + editable install (.[test]) + web client build + ruff + pytest
-#   make demo    start the session server with the demo session and print its links
+#   make demo    start the session server with the demo scenes and print their links
 #   make lint    ruff check + ruff format --check
 #   make format  ruff format + ruff check --fix
 #   make bench   run every bench/*.py script
@@ -15,15 +15,23 @@ export VTK_DEFAULT_OPENGL_WINDOW ?= vtkEGLRenderWindow
 # uv on PATH, else the one installed into the venv (after the pip fallback below).
 UV = $(shell command -v uv 2>/dev/null || echo $(VENV)/bin/uv)
 
-.PHONY: test demo lint format bench venv install web lock
+.PHONY: test demo assets assets-check lint format bench venv install web lock
 
 test: install web lint
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-# The main job on its embedded defaults: the session server with the demo session on
-# 127.0.0.1:8765 (data in ./lattice-data); it prints the presenter and viewer links.
+# The main job on its embedded defaults: the session server with every demo scene, one
+# session each (docs/scenes.md), on 127.0.0.1:8765 (data in ./lattice-data); it prints a
+# presenter and a viewer link per scene.
 demo: install web
-	$(VENV)/bin/lattice serve --demo
+	$(VENV)/bin/lattice demo --scene all
+
+# Rebuild the demo scenes' assets (scenes/assets/) from ../shared/data; assets-check compares.
+assets: install
+	$(PY) -m scenes.build_assets
+
+assets-check: install
+	$(PY) -m scenes.build_assets --check
 
 lint: install
 	$(VENV)/bin/ruff check .

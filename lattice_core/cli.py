@@ -28,12 +28,13 @@ from lattice_core.topology import LatticeMeshError
 COMMANDS: list[tuple[str, str, str]] = [
     ("info", "print statistics of a mesh file", "lattice_core.cli:add_info"),
     ("tessellate", "round a mesh and write its triangles", "lattice_core.cli:add_tessellate"),
-    ("demo", "round and render the built-in demo model", "lattice_core.cli:add_demo"),
+    ("demo", "serve the demo scenes (CT slices, jaw motion, ...)", "scenes.cli:add_demo"),
     ("reconstruct", "CT/MR volume -> Lattice mesh", "lattice_core.volume.cli:add_reconstruct"),
     ("slices", "volume slice -> PNG with its placement", "lattice_core.volume.cli:add_slices"),
+    ("volume", "attach a CT/MR volume to a session (upload)", "clients.volume_cli:add_volume"),
     ("convert", "convert a dense triangle mesh to a .lat file", "lattice_core.convert:add_parser"),
     ("export", "write X3D/VRML or a tessellated surface", "lattice_core.x3d:add_export"),
-    ("serve", "run the session server", "session.cli:add_serve"),
+    ("serve", "run the session server (--demo: with the demo scenes)", "scenes.cli:add_serve"),
     ("token", "print a join link for a session", "session.cli:add_token"),
     ("view", "show a live session in a pyvista window", "clients.viewer:add_view"),
     ("record", "export a session to a .lrec recording", "replay.cli:add_record"),
@@ -202,21 +203,6 @@ def _run_tessellate(args: argparse.Namespace) -> int:
     tri = round_mesh(load(args.input)).tessellate(args.n)
     write_triangles(tri, args.output)
     print(f"wrote {args.output}: {len(tri.faces)} triangles, {len(tri.vertices)} vertices")
-    return 0
-
-
-# -- demo ---------------------------------------------------------------------------------------
-
-
-def add_demo(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out-dir", default="out/demo", type=Path, help="where to write files")
-    parser.set_defaults(func=_run_demo)
-
-
-def _run_demo(args: argparse.Namespace) -> int:
-    from lattice_core.demo import run
-
-    run(out_dir=args.out_dir)
     return 0
 
 

@@ -1,4 +1,9 @@
-"""``lattice serve`` and ``lattice token`` (registered in lattice_core/cli.py's COMMANDS)."""
+"""The session server's command line: its options, :func:`run_serve`, and ``lattice token``.
+
+``lattice serve`` itself is registered by the scenes package (scenes/cli.py), which adds
+``--demo`` on top of :func:`add_server_options` and builds the demo scenes once the server
+listens; ``lattice token`` is registered here (lattice_core/cli.py's COMMANDS).
+"""
 
 from __future__ import annotations
 
@@ -8,30 +13,24 @@ import gc
 import logging
 import signal
 import sys
+from collections.abc import Awaitable, Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from session.auth import ADMIN_SESSION, DEFAULT_TTL, signer_for
 from session.ops import ROLES
 
+if TYPE_CHECKING:
+    from session.server import RunningServer
+
 DEFAULT_DATA = "lattice-data"
 
 
-def add_serve(parser: argparse.ArgumentParser) -> None:
+def add_server_options(parser: argparse.ArgumentParser) -> None:
+    """The options of the server (address, data dir, limits) that :func:`run_serve` reads."""
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8765, help="TCP port; 0 picks a free one")
     parser.add_argument("--data", default=DEFAULT_DATA, help=f"data dir (default ./{DEFAULT_DATA})")
-    parser.add_argument(
-        "--demo",
-        action="store_true",
-        help="create a demo session with the built-in model; print its links",
-    )
-    parser.add_argument(
-        "--demo-anatomy",
-        choices=("phantom", "generated"),
-        default="phantom",
-        help="demo models: reconstructed from the head phantom (default; slow on the first "
-        "start only) or one generated mandible (instant)",
-    )
     parser.add_argument("--public-url", help="base URL for join links (default http://HOST:PORT)")
     parser.add_argument("--rate-limit", type=float, help="frames/s per connection (default 120)")
     parser.add_argument(
@@ -69,17 +68,35 @@ def add_serve(parser: argparse.ArgumentParser) -> None:
         "--max-upload",
         type=int,
         default=256 << 20,
-        help="bytes of one dense-mesh or recording upload (default 256 MiB)",
+        help="bytes of one dense-mesh, volume or recording upload (default 256 MiB)",
+    )
+    parser.add_argument(
+        "--max-volume-bytes",
+        type=int,
+        default=1 << 30,
+        help="bytes of the samples of one parsed volume; a file whose header claims more is "
+        "refused before anything is allocated (default 1 GiB)",
     )
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+
+
+def add_serve(parser: argparse.ArgumentParser) -> None:
+    """``python -m session serve``: the server alone (``lattice serve`` adds ``--demo``)."""
+    add_server_options(parser)
     parser.set_defaults(func=run_serve)
 
 
-def run_serve(args: argparse.Namespace) -> int:
-    return asyncio.run(_serve(args))
+#: Called with the started server before it serves (the demo scenes are built this way).
+AfterStart = Callable[["RunningServer"], Awaitable[None]]
 
 
-async def _serve(args: argparse.Namespace) -> int:
+def run_serve(args: argparse.Namespace, after_start: AfterStart | None = None) -> int:
+    """Serve until SIGINT or SIGTERM, with the options of :func:`add_server_options`; runs
+    ``after_start(running)`` once the server listens."""
+    return asyncio.run(_serve(args, after_start))
+
+
+async def _serve(args: argparse.Namespace, after_start: AfterStart | None) -> int:
     from dataclasses import replace
 
     from session.listener import ConnectionLimits
@@ -92,7 +109,7 @@ async def _serve(args: argparse.Namespace) -> int:
         if args.rate_limit <= 0:
             raise SystemExit(f"--rate-limit={args.rate_limit} must be positive")
         limits = replace(limits, rate=args.rate_limit, burst=max(1, int(2 * args.rate_limit)))
-    for name in ("max_connections", "max_connections_per_ip", "max_upload"):
+    for name in ("max_connections", "max_connections_per_ip", "max_upload", "max_volume_bytes"):
         value = getattr(args, name)
         if value is not None and value < 1:
             raise SystemExit(f"--{name.replace('_', '-')}={value} must be at least 1")
@@ -104,6 +121,7 @@ async def _serve(args: argparse.Namespace) -> int:
         limits=limits,
         public_url=args.public_url,
         max_upload=args.max_upload,
+        max_volume_bytes=args.max_volume_bytes,
         heartbeat=args.heartbeat,
         connections=ConnectionLimits(
             max_connections=args.max_connections,
@@ -119,18 +137,12 @@ async def _serve(args: argparse.Namespace) -> int:
     print(
         f"lattice serve: listening on {running.url} (data: {Path(args.data).resolve()})", flush=True
     )
-    if args.demo:
-        from session.demo import setup_demo
-
-        session = await setup_demo(running.server, anatomy=args.demo_anatomy)
-        signer = running.server.signer
-        print(
-            f"presenter: {running.server.link(signer.mint(session, 'presenter', name='Presenter'))}"
-        )
-        print(
-            f"viewer:    {running.server.link(signer.mint(session, 'viewer', name='Viewer'))}",
-            flush=True,
-        )
+    if after_start is not None:
+        try:
+            await after_start(running)
+        except BaseException:
+            await running.stop()
+            raise
     # Everything allocated so far (modules, the demo's models) lives as long as the server: keep
     # it out of the collector's scans, which otherwise stall the event loop (bench/load.py saw
     # 89 ms pauses with 1,000 clients).

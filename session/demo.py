@@ -1,14 +1,10 @@
-"""The demo session of ``lattice serve --demo``: a reconstructed head, a jaw track, a note.
+"""A generated session for tests and load runs that need no data: one model, a jaw track.
 
-With ``anatomy="phantom"`` (what the CLI uses) the models are reconstructed from the procedural
-head phantom of :mod:`lattice_core.volume.phantom`: volume -> threshold (skin, then bone with a
-seed point in the skull and one in the mandible) -> marching cubes -> conversion to Lattice
-meshes of a few hundred bytes each. The skin starts faded so the bone shows through. With
-``anatomy="generated"`` (quick, used by tests) the single mandible-like model of
-:func:`lattice_core.demo.demo_model` is used instead.
-
-The jaw track opens and closes the mandible about the condylar hinge axis, sampled every 0.11 s
-as in a recorded mandibular movement, and plays in a loop.
+:func:`setup_demo` fills a session with the mandible-like model of
+:func:`lattice_core.demo.demo_model` (built in code), a note and a jaw track that opens and
+closes it about the condylar hinge axis, sampled every 0.11 s as in a recorded mandibular
+movement, playing in a loop. The demo a surgeon opens (``lattice demo``) is built from real
+anatomy by the scenes package (scenes/, docs/scenes.md).
 """
 
 from __future__ import annotations
@@ -16,8 +12,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 
 from lattice_core.mesh import LatticeMesh
@@ -42,8 +36,6 @@ class Hinge:
 
 #: The generated demo model's condyles; the model faces +y.
 GENERATED_HINGE = Hinge((0.0, -30.0, 46.0), -1.0, 1.0)
-#: The phantom's condyles (ramus tops at y = 15, z = -25 mm); LPS, so anterior is -y.
-PHANTOM_HINGE = Hinge((0.0, 15.0, -25.0), 1.0, -1.0)
 
 
 def jaw_track(
@@ -82,73 +74,22 @@ class DemoPart:
     opacity: float = 1.0
 
 
-def phantom_parts(
-    progress: Callable[[str], None] | None = None, *, tolerance: float = 0.001
-) -> list[DemoPart]:
-    """Skin, skull and mandible Lattice models reconstructed from the head phantom.
-
-    Takes tens of seconds (three conversions); ``progress`` receives one line per step.
-    """
-    from lattice_core.volume import head_phantom
-    from lattice_core.volume.phantom import BONE_LEVEL, SKIN_LEVEL
-    from lattice_core.volume.reconstruct import reconstruct
-
-    say = progress or (lambda line: None)
-    say("demo: building the head phantom volume (96^3, 2.5 mm voxels)")
-    volume, geometry = head_phantom((96, 96, 96), field_of_view=(240.0, 240.0, 240.0), seed=1)
-    chin = (
-        0.0,
-        geometry.mandible_center[1] - geometry.mandible_arc_radius,
-        geometry.mandible_center[2],
-    )
-    crown = (
-        0.0,
-        geometry.skull_center[1],
-        geometry.skull_center[2] + 0.5 * sum((geometry.skull_outer[2], geometry.skull_inner[2])),
-    )
-    specs = [
-        ("skin", "Skin", {"threshold": SKIN_LEVEL}, (0.96, 0.80, 0.69), 0.35),
-        ("skull", "Skull", {"threshold": BONE_LEVEL, "seed": crown}, (0.93, 0.91, 0.84), 1.0),
-        ("mandible", "Mandible", {"threshold": BONE_LEVEL, "seed": chin}, (0.93, 0.89, 0.80), 1.0),
-    ]
-    parts = []
-    for node, name, options, color, opacity in specs:
-        say(f"demo: reconstructing the {name.lower()} and converting it to a Lattice mesh")
-        mesh = reconstruct(volume, tolerance=tolerance, **options)
-        parts.append(DemoPart(node, name, mesh, color, opacity))
-    return parts
-
-
 def generated_parts() -> list[DemoPart]:
     from lattice_core.demo import demo_model
 
     return [DemoPart("mandible", "Mandible (demo)", demo_model(), (0.93, 0.89, 0.8))]
 
 
-async def setup_demo(server: SessionServer, *, anatomy: str = "generated") -> str:
-    """Create (once) and fill the demo session; returns its id. Idempotent across restarts.
-
-    Args:
-        anatomy: "phantom" (skin, skull and mandible reconstructed from the head phantom, slow
-            on the first start only) or "generated" (one built-in model, instant).
-    """
-    if anatomy not in ("phantom", "generated"):
-        raise ValueError(f"anatomy={anatomy!r} must be 'phantom' or 'generated'")
+async def setup_demo(server: SessionServer) -> str:
+    """Create (once) and fill the generated session; returns its id. Idempotent across
+    restarts."""
     with contextlib.suppress(SessionExists):  # already made by an earlier start
         await server.create_session(DEMO_SESSION, name="Lattice demo: head and mandible")
     room = await server.room(DEMO_SESSION)
     if room.scene.nodes:
         return DEMO_SESSION
-    if anatomy == "phantom":
-
-        def progress(line: str) -> None:
-            print(line, file=sys.stderr, flush=True)
-
-        parts = await asyncio.to_thread(phantom_parts, progress)
-        hinge = PHANTOM_HINGE
-    else:
-        parts = generated_parts()
-        hinge = GENERATED_HINGE
+    parts = generated_parts()
+    hinge = GENERATED_HINGE
     ops: list[dict] = []
     for part in parts:
         entry = await asyncio.to_thread(server.models.put_mesh, part.mesh)

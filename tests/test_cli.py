@@ -91,7 +91,7 @@ def test_tessellate_writes_a_closed_triangle_mesh(jaw_obj, tmp_path, capsys):
 
 
 def test_demo_writes_ply_and_png(tmp_path, capsys):
-    assert main(["demo", "--out-dir", str(tmp_path)]) == 0
+    assert main(["demo", "--offline", "--out-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     ply, png = tmp_path / "jaw.ply", tmp_path / "jaw.png"
     assert str(ply) in out and str(png) in out

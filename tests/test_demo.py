@@ -1,4 +1,4 @@
-"""The demo session's jaw track opens the mouth of the model it drives."""
+"""The generated session's jaw track opens the mouth of the model it drives."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lattice_core.demo import demo_model
-from session.demo import GENERATED_HINGE, PHANTOM_HINGE, jaw_track
+from session.demo import GENERATED_HINGE, jaw_track
 from session.timeline import _quat_matrix
 
 
@@ -19,12 +19,8 @@ def _generated_chin() -> np.ndarray:
     return vertices[np.argmax(np.linalg.norm(vertices - GENERATED_HINGE.point, axis=1))]
 
 
-@pytest.mark.parametrize(
-    ("hinge", "chin"),
-    [(PHANTOM_HINGE, np.array([0.0, -65.0, -55.0])), (GENERATED_HINGE, _generated_chin())],
-    ids=["phantom", "generated"],
-)
-def test_jaw_track_lowers_the_chin_and_glides_the_condyles(hinge, chin):
+def test_jaw_track_lowers_the_chin_and_glides_the_condyles():
+    hinge, chin = GENERATED_HINGE, _generated_chin()
     times, poses = jaw_track(hinge)
     assert times[0] == 0.0 and np.allclose(np.diff(times), 0.11)
     widest = poses[len(poses) // 2]
@@ -33,12 +29,3 @@ def test_jaw_track_lowers_the_chin_and_glides_the_condyles(hinge, chin):
     glide = _moved(widest, hinge_point) - hinge_point
     assert glide == pytest.approx([0.0, 2.0 * hinge.forward, 0.0], abs=1e-9)
     assert np.allclose(_moved(poses[0], chin), chin)
-
-
-def test_setup_demo_rejects_unknown_anatomy():
-    import asyncio
-
-    from session.demo import setup_demo
-
-    with pytest.raises(ValueError, match="anatomy='skull' must be"):
-        asyncio.run(setup_demo(None, anatomy="skull"))  # type: ignore[arg-type]

@@ -11,6 +11,7 @@ with its geometry. Reference: teem.sourceforge.net/nrrd/format.html (v5).
 
 from __future__ import annotations
 
+import bz2
 import gzip
 import math
 import re
@@ -153,11 +154,11 @@ def write_nrrd(
             data go to a sibling ``.raw`` / ``.raw.gz`` file.
         volume: any Volume; world space is written as ``3D-right-handed`` unless
             ``volume.metadata["space"]`` names an NRRD space.
-        encoding: ``"raw"`` or ``"gzip"``.
+        encoding: ``"raw"``, ``"gzip"`` or ``"bzip2"`` (smaller for CT samples, slower).
     """
     path = Path(path)
-    if encoding not in ("raw", "gzip"):
-        raise VolumeError(f"encoding={encoding!r} must be 'raw' or 'gzip'")
+    if encoding not in ("raw", "gzip", "bzip2"):
+        raise VolumeError(f"encoding={encoding!r} must be 'raw', 'gzip' or 'bzip2'")
     detached = detached or path.suffix == ".nhdr"
     data = np.asarray(volume.data)
     dtype = data.dtype.newbyteorder("<") if data.dtype.itemsize > 1 else data.dtype
@@ -167,6 +168,8 @@ def write_nrrd(
     payload = np.ascontiguousarray(data.transpose(2, 1, 0)).astype(dtype, copy=False).tobytes()
     if encoding == "gzip":
         payload = gzip.compress(payload, compresslevel=6, mtime=0)
+    elif encoding == "bzip2":
+        payload = bz2.compress(payload, compresslevel=9)
     space = str(volume.metadata.get("space") or "3D-right-handed")
     if space.lower() in _SPACE_ALIASES:
         space = _SPACE_ALIASES[space.lower()]
@@ -187,7 +190,9 @@ def write_nrrd(
     ]
     written = [path]
     if detached:
-        data_path = path.with_suffix(".raw.gz" if encoding == "gzip" else ".raw")
+        data_path = path.with_suffix(
+            {"raw": ".raw", "gzip": ".raw.gz", "bzip2": ".raw.bz2"}[encoding]
+        )
         lines.append(f"data file: {data_path.name}")
         path.write_text("\n".join(lines) + "\n", encoding="ascii")
         data_path.write_bytes(payload)

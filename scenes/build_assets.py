@@ -1,0 +1,296 @@
+"""Rebuild every asset of the demo scenes from ../shared/data (PROVENANCE.md there).
+
+    .venv/bin/python -m scenes.build_assets            # rewrite scenes/assets/
+    .venv/bin/python -m scenes.build_assets --check    # rebuild into a temporary folder and
+                                                       # compare with the committed bytes
+    .venv/bin/python -m scenes.build_assets --only headsq.nrrd --check
+
+What each asset is made of, and how (the same facts are in scenes/assets/MANIFEST.json, which
+this script writes, and in scenes/assets/NOTICE.md):
+
+- ``headsq.nrrd``: the VTK headsq scan (64 x 64 x 93 int16), samples unchanged, bzip2. The
+  source header has spacings only (3.2, 3.2, 1.5 mm, ``3D-left-handed``); the anatomy says its
+  y axis runs from the face backwards and its z axis from the crown down, so the asset's space
+  directions reverse z (crown up: left-posterior-superior, as DICOM) and centre the grid on the
+  origin. Models reconstructed from it share that frame.
+- ``ct_skin.lat``, ``ct_bone.lat``: reconstructed from ``headsq.nrrd`` at the iso levels of
+  VTK's medical examples (skin 500, bone 1150), the largest component each; the skin at half
+  the usual tolerance (its thin air passages).
+- ``mandible.lat``: the ArtiSynth mandible with its teeth (one closed surface), at half the
+  usual tolerance (the teeth).
+- ``maxilla.lat`` and ``upper_teeth.lat``: the ArtiSynth maxilla split by component: its 14
+  closed components are the upper teeth, the open rest is bone. Same frame as the mandible.
+- ``jaw_hingeopenchew.json``: the jaw's hinge-open-chew motion (``jaw_pose_hingeopenchew.raw``)
+  as track keyframes, every 10th pose (0.01 s apart), times from 0; each rotation is
+  re-orthonormalised (the file prints two decimals) and the largest correction is recorded.
+
+Lattice conversion is deterministic for a given input and seed, so ``--check`` expects equal
+bytes everywhere; the conversions take minutes on two cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+ASSETS = Path(__file__).resolve().parent / "assets"
+#: The shared data folder: $LATTICE_SHARED_DATA, else ../shared/data next to the repository.
+SHARED = Path(
+    os.environ.get("LATTICE_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data"
+)
+LICENSES = ("ArtiSynth_Models_LICENSE.txt", "VTKData_Copyright.txt")
+HEADSQ = "volumes/headsq/quarter.nhdr"
+MANDIBLE = "meshes/mandible_artisynth_jaw_smooth.obj"
+MAXILLA = "meshes/maxilla_artisynth.obj"
+JAW_POSES = "motion/jaw_pose_hingeopenchew.raw"
+SKIN_LEVEL, BONE_LEVEL = 500.0, 1150.0
+TRACK_EVERY = 10  # poses of the 1 ms file per keyframe
+TOLERANCE = 1e-3  # relative RMS of a conversion (the converter's default) ...
+#: ... but these: the CT skin's thin air passages need a closer fit to stay within a voxel of
+#: the scan's boundary (tests/test_volume_alignment.py), and the lower teeth, one surface with
+#: the mandible, would melt into the bone at 1e-3.
+SKIN_TOLERANCE = 5e-4
+MANDIBLE_TOLERANCE = 5e-4
+
+
+def _say(line: str) -> None:
+    print(f"build_assets: {line}", file=sys.stderr, flush=True)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _sources_sha256(shared: Path, names: list[str]) -> dict[str, str]:
+    return {name: _sha256(shared / name) for name in names}
+
+
+# -- the volume and its models ------------------------------------------------------------------
+
+
+def upright_headsq(shared: Path):
+    """The headsq volume with the asset's geometry (see the module docstring)."""
+    from lattice_core.volume import Volume, read_volume
+
+    source = read_volume(shared / HEADSQ)
+    spacing = source.spacing
+    shape = np.array(source.shape)
+    affine = np.diag([spacing[0], spacing[1], -spacing[2], 1.0])
+    affine[:3, 3] = -affine[:3, :3] @ ((shape - 1) / 2)
+    return Volume(source.data, affine, "unknown", {"space": "left-posterior-superior"})
+
+
+def build_headsq(shared: Path, out: Path) -> dict:
+    from lattice_core.volume import write_nrrd
+
+    write_nrrd(out / "headsq.nrrd", upright_headsq(shared), encoding="bzip2")
+    return {
+        "made_from": _sources_sha256(shared, [HEADSQ]),
+        "how": "samples unchanged; space directions (3.2,0,0) (0,3.2,0) (0,0,-1.5), centred",
+        "license": "VTKData_Copyright.txt",
+    }
+
+
+def _reconstruct(out: Path, name: str, level: float, tolerance: float) -> dict:
+    from lattice_core.volume import read_volume
+    from lattice_core.volume.reconstruct import reconstruct_with_report
+
+    volume = read_volume(out / "headsq.nrrd")
+    result = reconstruct_with_report(volume, threshold=level, tolerance=tolerance)
+    (out / name).write_bytes(result.data)
+    report = result.report
+    return {
+        "made_from": {"headsq.nrrd": _sha256(out / "headsq.nrrd")},
+        "how": f"threshold {level:g}, largest component, marching cubes, Taubin 10, "
+        f"converted at tolerance {tolerance:g}",
+        "rel_rms": report.rel_rms,
+        "license": "VTKData_Copyright.txt",
+    }
+
+
+# -- the jaw ------------------------------------------------------------------------------------
+
+
+def _load_obj(path: Path):
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh", process=True)
+    return mesh
+
+
+def _convert(
+    vertices: np.ndarray, faces: np.ndarray, out: Path, name: str, tolerance: float = TOLERANCE
+) -> dict:
+    from lattice_core.convert import convert_with_report
+
+    result = convert_with_report(vertices, faces, tolerance)
+    (out / name).write_bytes(result.data)
+    return {"rel_rms": result.report.rel_rms, "rel_hausdorff": result.report.rel_hausdorff}
+
+
+def build_mandible(shared: Path, out: Path) -> dict:
+    mesh = _load_obj(shared / MANDIBLE)
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    figures = _convert(vertices, faces, out, "mandible.lat", MANDIBLE_TOLERANCE)
+    return {
+        "made_from": _sources_sha256(shared, [MANDIBLE]),
+        "how": f"converted at tolerance {MANDIBLE_TOLERANCE:g}",
+        **figures,
+        "license": "ArtiSynth_Models_LICENSE.txt",
+    }
+
+
+def _maxilla_parts(shared: Path):
+    """(bone, teeth) of the maxilla: its closed components are the teeth."""
+    import trimesh
+
+    parts = _load_obj(shared / MAXILLA).split(only_watertight=False)
+    teeth = [p for p in parts if p.is_watertight]
+    bone = [p for p in parts if not p.is_watertight]
+    return trimesh.util.concatenate(bone), trimesh.util.concatenate(teeth), len(teeth)
+
+
+def build_maxilla(shared: Path, out: Path) -> dict:
+    bone, _, _ = _maxilla_parts(shared)
+    figures = _convert(np.asarray(bone.vertices), np.asarray(bone.faces), out, "maxilla.lat")
+    return {
+        "made_from": _sources_sha256(shared, [MAXILLA]),
+        "how": f"the open components (bone), converted at tolerance {TOLERANCE:g}",
+        **figures,
+        "license": "ArtiSynth_Models_LICENSE.txt",
+    }
+
+
+def build_upper_teeth(shared: Path, out: Path) -> dict:
+    _, teeth, count = _maxilla_parts(shared)
+    figures = _convert(np.asarray(teeth.vertices), np.asarray(teeth.faces), out, "upper_teeth.lat")
+    return {
+        "made_from": _sources_sha256(shared, [MAXILLA]),
+        "how": f"the {count} closed components (teeth), converted at tolerance {TOLERANCE:g}",
+        **figures,
+        "license": "ArtiSynth_Models_LICENSE.txt",
+    }
+
+
+def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation closest to a 3x3 matrix in the Frobenius norm (polar decomposition)."""
+    u, _, vt = np.linalg.svd(matrix)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def quaternion(rotation: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix, w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+    q = np.array([w, x, y, z])
+    return q if w >= 0 else -q
+
+
+def build_track(shared: Path, out: Path) -> dict:
+    rows = np.loadtxt(shared / JAW_POSES)
+    rows = rows[::TRACK_EVERY]
+    times, poses, worst = [], [], 0.0
+    for row in rows:
+        matrix = row[1:].reshape(4, 4)
+        rotation = nearest_rotation(matrix[:3, :3])
+        worst = max(worst, float(np.abs(rotation - matrix[:3, :3]).max()))
+        q = quaternion(rotation)
+        times.append(round(float(row[0] - rows[0, 0]), 6))
+        poses.append([round(float(v), 6) for v in (*matrix[:3, 3], *q)])
+    # Six decimals keep the quaternions unit within 1e-6 (track.add's tolerance); renormalise.
+    for pose in poses:
+        norm = float(np.linalg.norm(pose[3:]))
+        pose[3:] = [round(v / norm, 9) for v in pose[3:]]
+    track = {
+        "source": JAW_POSES,
+        "step_s": round(float(rows[1, 0] - rows[0, 0]), 6),
+        "keyframes": len(times),
+        "max_orthonormal_correction": round(worst, 6),
+        "times": times,
+        "poses": poses,
+    }
+    (out / "jaw_hingeopenchew.json").write_text(json.dumps(track, indent=None) + "\n")
+    return {
+        "made_from": _sources_sha256(shared, [JAW_POSES]),
+        "how": f"every {TRACK_EVERY}th pose, rotations re-orthonormalised "
+        f"(largest correction {worst:.4f})",
+        "license": "ArtiSynth_Models_LICENSE.txt",
+    }
+
+
+# -- the table of assets ------------------------------------------------------------------------
+
+#: name -> builder(shared, out) -> manifest facts; in build order (the CT models need the
+#: volume asset).
+BUILDERS: dict[str, Callable[[Path, Path], dict]] = {
+    "headsq.nrrd": build_headsq,
+    "ct_skin.lat": lambda shared, out: _reconstruct(out, "ct_skin.lat", SKIN_LEVEL, SKIN_TOLERANCE),
+    "ct_bone.lat": lambda shared, out: _reconstruct(out, "ct_bone.lat", BONE_LEVEL, TOLERANCE),
+    "mandible.lat": build_mandible,
+    "maxilla.lat": build_maxilla,
+    "upper_teeth.lat": build_upper_teeth,
+    "jaw_hingeopenchew.json": build_track,
+}
+
+
+def build(shared: Path, out: Path, only: list[str] | None = None) -> dict:
+    """Build the assets named in ``only`` (default all) into ``out``; returns their manifest
+    entries. An asset another one is made from is copied from ``ASSETS`` when not rebuilt."""
+    names = only or list(BUILDERS)
+    manifest = {}
+    for name in names:
+        made_from_the_volume = name in ("ct_skin.lat", "ct_bone.lat")
+        if made_from_the_volume and not (out / "headsq.nrrd").exists():
+            shutil.copy(ASSETS / "headsq.nrrd", out / "headsq.nrrd")
+        started = time.perf_counter()
+        _say(f"{name} ...")
+        facts = BUILDERS[name](shared, out)
+        path = out / name
+        manifest[name] = {"bytes": path.stat().st_size, "sha256": _sha256(path), **facts}
+        _say(f"{name}: {path.stat().st_size} bytes in {time.perf_counter() - started:.1f} s")
+    return manifest
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="compare, do not write")
+    parser.add_argument("--only", action="append", choices=list(BUILDERS), help="one asset")
+    parser.add_argument("--shared", type=Path, default=SHARED, help=f"default {SHARED}")
+    args = parser.parse_args(argv)
+    if not args.shared.is_dir():
+        print(f"lattice: error: {args.shared} is not a folder (set LATTICE_SHARED_DATA)")
+        return 2
+    if not args.check:
+        ASSETS.mkdir(exist_ok=True)
+        manifest = build(args.shared, ASSETS, args.only)
+        path = ASSETS / "MANIFEST.json"
+        known = json.loads(path.read_text()) if path.exists() else {}
+        known.update(manifest)
+        path.write_text(json.dumps(dict(sorted(known.items())), indent=1) + "\n")
+        (ASSETS / "licenses").mkdir(exist_ok=True)
+        for name in LICENSES:
+            (ASSETS / "licenses" / name).write_bytes((args.shared / "licenses" / name).read_bytes())
+        return 0
+    with tempfile.TemporaryDirectory() as folder:
+        manifest = build(args.shared, Path(folder), args.only)
+        differ = [n for n, e in manifest.items() if e["sha256"] != _sha256(ASSETS / n)]
+    for name, entry in manifest.items():
+        state = "DIFFERS" if name in differ else "same bytes"
+        print(f"{name:24s} {entry['bytes']:8d} B  {state}")
+    return 1 if differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
