@@ -64,7 +64,6 @@ def _format_of(request: web.Request) -> str:
     if fmt is None:
         name = request.query.get("filename", "").lower()
         fmt = next((f for f, suffix in FORMATS.items() if name.endswith(suffix)), "")
-        fmt = "nii.gz" if name.endswith(".nii.gz") else fmt
     if fmt not in FORMATS:
         raise OpRejected(
             "bad_value",

@@ -369,3 +369,33 @@ async def test_a_reconstruction_the_volume_cannot_give_fails_with_the_reason(run
             answer = await r.json()
     assert (r.status, answer["error"]) == (400, "bad_model")
     assert "needs the modality" in answer["message"], answer
+
+
+async def test_lattice_volume_attaches_a_dicom_folder_and_refuses_a_bad_file(
+    tmp_path, running, capsys
+):
+    from lattice_core.cli import main
+    from tests.test_volume_readers import write_series
+
+    samples = np.random.default_rng(1).normal(0, 200, (12, 10, 6)).astype(np.float32)
+    write_series(tmp_path / "series", samples)
+    link = running.server.link(mint(running, "presenter"))
+    code = await asyncio.to_thread(
+        main, ["volume", link, str(tmp_path / "series"), "--volume", "mr", "--name", "Series"]
+    )
+    assert code == 0, capsys.readouterr().err
+    assert "volume 'mr' (12 x 10 x 6 samples, CT) is in the session" in capsys.readouterr().out
+    shown = volumes(running.server.rooms["s1"].committed_scene)["mr"]
+    assert (shown.shape, shown.name, shown.modality) == ((12, 10, 6), "Series", "CT")
+    # A detached NRRD header travels as one NRRD, read here.
+    volume, _ = head_phantom((10, 12, 14), seed=1)
+    write_nrrd(tmp_path / "head.nhdr", volume)
+    args = ["volume", link, str(tmp_path / "head.nhdr"), "--volume", "head"]
+    assert await asyncio.to_thread(main, args) == 0
+    (tmp_path / "bad.nrrd").write_bytes(b"NRRD0004\ndimension: 3\n\n")
+    args = ["volume", link, str(tmp_path / "bad.nrrd"), "--volume", "bad"]
+    assert await asyncio.to_thread(main, args) == 2
+    assert "lattice: error: the uploaded volume: required field" in capsys.readouterr().err
+    viewer = running.server.link(mint(running, "viewer"))
+    assert await asyncio.to_thread(main, ["volume", viewer, str(tmp_path / "head.nhdr")]) == 2
+    assert "role viewer may not upload" in capsys.readouterr().err
