@@ -57,6 +57,13 @@ def shown_slices(scene: Scene) -> list[ShownSlice]:
     return out
 
 
+def grey_pixels(png: bytes) -> np.ndarray:
+    """(H, W) uint8 of an 8-bit grey PNG."""
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("L"))
+
+
 class SliceFetcher:
     """Downloads slice images with a client's token, keeping the last ``keep`` of them."""
 
@@ -67,15 +74,12 @@ class SliceFetcher:
 
     async def fetch(self, scene: Scene) -> list[ShownSlice]:
         """The planes ``scene`` shows, with their pixels (downloaded when not held yet)."""
-        from PIL import Image
-
         out = []
         for shown in shown_slices(scene):
             pixels = self._images.get(shown.url)
             if pixels is None:
                 data = await self.client.download(shown.url)
-                image = await asyncio.to_thread(lambda d=data: Image.open(io.BytesIO(d)))
-                pixels = np.asarray(image.convert("L"))
+                pixels = await asyncio.to_thread(grey_pixels, data)
                 self._images[shown.url] = pixels
                 while len(self._images) > self.keep:
                     self._images.pop(next(iter(self._images)))

@@ -21,10 +21,12 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from clients.client import SessionClient, edited_mesh
+from clients.client import SessionClient
+from clients.models import edited_mesh
 from clients.slices import ShownSlice, SliceFetcher
 from session.scene import Scene
 from session.timeline import node_matrix
@@ -33,6 +35,7 @@ FRAME_INTERVAL = 1.0 / 30.0
 
 
 def add_view(parser: argparse.ArgumentParser) -> None:
+    """show a live session in a pyvista window"""
     parser.add_argument("url", help="join link (http://HOST:PORT/join#token=...) or server URL")
     parser.add_argument("--token", help="join token, if the URL has none")
     parser.add_argument("--screenshot", metavar="PNG", help="render once offscreen and exit")
@@ -68,10 +71,10 @@ class SceneView:
 
     def __init__(self, plotter) -> None:
         self.plotter = plotter
-        self._nodes: dict[str, tuple[object, object]] = {}  # id -> (TriangleMesh, actor)
+        self._nodes: dict[str, tuple[Any, Any]] = {}  # id -> (TriangleMesh, pyvista actor)
         self._overlay: list = []
         self._overlay_key: tuple | None = None
-        self._slices: dict[tuple[str, str], tuple[str, object]] = {}  # -> (url, actor)
+        self._slices: dict[tuple[str, str], tuple[str, Any]] = {}  # -> (url, actor)
 
     def update(
         self,
@@ -164,8 +167,8 @@ class SceneView:
         for inc in scene.incisions.values():
             if inc.node not in bases:
                 continue
-            patch, u, v = (np.array(c) for c in zip(*inc.points, strict=True))
-            p, _ = round_mesh(bases[inc.node]).evaluate(patch, u, v)
+            patches, us, vs = (np.array(c) for c in zip(*inc.points, strict=True))
+            p, _ = round_mesh(bases[inc.node]).evaluate(patches, us, vs)
             world = _world(scene, inc.node, p, server_time)
             if inc.closed:
                 world = np.vstack([world, world[:1]])

@@ -31,6 +31,7 @@ AS_IS = {".zip": "zip", ".dcm": "dcm", ".nii": "nii", ".gz": "nii.gz", ".nrrd": 
 
 
 def add_volume(parser: argparse.ArgumentParser) -> None:
+    """attach a CT/MR volume to a session"""
     parser.add_argument("link", metavar="LINK", help="join link of a host or presenter")
     parser.add_argument("path", metavar="PATH", type=Path, help="DICOM folder or volume file")
     parser.add_argument("--volume", default="ct", help="its id in the scene (default ct)")

@@ -1,4 +1,4 @@
-"""``lattice demo`` and ``lattice serve`` (registered in lattice_core/cli.py's COMMANDS).
+"""``lattice demo`` and ``lattice serve`` (pyproject.toml's ``lattice.commands`` entry points).
 
 ``lattice demo [--scene ct|jaw|lesson|all]`` starts the session server (the options of
 ``lattice serve``) and builds each chosen scene in a session of its own, then prints a
@@ -31,6 +31,7 @@ def _scene_option(parser: argparse.ArgumentParser, default: str | None) -> None:
 
 
 def add_demo(parser: argparse.ArgumentParser) -> None:
+    """serve the demo scenes, one session each"""
     add_server_options(parser)
     _scene_option(parser, ALL)
     parser.add_argument(
@@ -45,6 +46,7 @@ def add_demo(parser: argparse.ArgumentParser) -> None:
 
 
 def add_serve(parser: argparse.ArgumentParser) -> None:
+    """run the session server (--demo: with the demo scenes)"""
     add_server_options(parser)
     parser.add_argument(
         "--demo", action="store_true", help="build the demo scenes (as lattice demo); see --scene"

@@ -72,7 +72,7 @@ class Stage:
         self.say(f"parsing {name}")
         job = attach_volume(self.server, self.session, self.asset(name), modality=modality)
         await self.server.jobs.wait(job)
-        if job.state != "done":
+        if job.state != "done" or job.result is None:
             raise SceneError(f"{name}: {job.error}")
         entry = self.server.volumes.entry(job.result["sha256"])
         assert entry is not None

@@ -19,8 +19,7 @@ import re
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-
-import numpy as np
+from typing import Any
 
 from lattice_core.atomic import atomic_write, remove_stale_temporaries
 from lattice_core.mesh import LatticeMesh
@@ -83,6 +82,27 @@ def private_folder(path: Path) -> Path:
     return path
 
 
+def inspect_lat(
+    data: bytes,
+    max_bytes: int = 64 << 20,
+    max_vertices: int = MAX_MODEL_VERTICES,
+    max_faces: int = MAX_MODEL_FACES,
+) -> ModelEntry:
+    """Decode untrusted .lat bytes within the limits and return their entry (not stored).
+    Blocking and CPU-bound: the server runs it in a worker process. Raises ModelError."""
+    from lattice_core.codec import CodecError, decode
+
+    if not data:
+        raise ModelError("upload is empty")
+    if len(data) > max_bytes:
+        raise ModelError(f"upload is {len(data)} bytes; the limit is {max_bytes}")
+    try:
+        mesh = decode(data, max_vertices=max_vertices, max_faces=max_faces)
+    except CodecError as exc:
+        raise ModelError(f"not a valid .lat file: {exc}") from exc
+    return model_entry(mesh, hashlib.sha256(data).hexdigest(), len(data))
+
+
 class ModelStore:
     """Content-addressed .lat files under ``root``.
 
@@ -107,29 +127,25 @@ class ModelStore:
     def _path(self, sha256: str, suffix: str) -> Path:
         return self.root / sha256[:2] / f"{sha256}{suffix}"
 
-    def put_lat(self, data: bytes, session: str | None = None) -> ModelEntry:
+    def put_lat(
+        self, data: bytes, session: str | None = None, inspected: ModelEntry | None = None
+    ) -> ModelEntry:
         """Validate (decode) and store .lat bytes; returns the entry (existing if already there).
 
         ``session``: the session it is uploaded for (it may read the model from now on); None
-        for models the operator or the server itself adds.
+        for models the operator or the server itself adds. ``inspected``: the entry
+        :func:`inspect_lat` made of these bytes elsewhere (the server decodes uploads in worker
+        processes), so that they are not decoded again here.
 
         Raises ModelError for an empty, oversized or undecodable upload (the codec's message,
         with offset and field, is included).
         """
-        from lattice_core.codec import CodecError, decode
-
-        if not data:
-            raise ModelError("upload is empty")
-        if len(data) > self.max_bytes:
-            raise ModelError(f"upload is {len(data)} bytes; the limit is {self.max_bytes}")
         sha = hashlib.sha256(data).hexdigest()
         known = self.entry(sha)
         if known is None:
-            try:
-                mesh = decode(data, max_vertices=self.max_vertices, max_faces=self.max_faces)
-            except CodecError as exc:
-                raise ModelError(f"not a valid .lat file: {exc}") from exc
-            entry = model_entry(mesh, sha, len(data))
+            entry = inspected or inspect_lat(
+                data, self.max_bytes, self.max_vertices, self.max_faces
+            )
         elif session is None or session in known.sessions:
             return known
         else:
@@ -138,11 +154,24 @@ class ModelStore:
             entry = ModelEntry(
                 **{**asdict(entry), "sessions": tuple(sorted({*entry.sessions, session}))}
             )
-        folder = private_folder(self._path(sha, "").parent)
-        atomic_write(folder / f"{sha}.json", json.dumps(asdict(entry)).encode(), mode=FILE_MODE)
-        if known is None:
-            atomic_write(folder / f"{sha}.lat", data, mode=FILE_MODE)  # the commit point
+        self._store(sha, json.dumps(asdict(entry)).encode(), None if known else data)
         return entry
+
+    def _store(self, sha: str, entry: bytes, data: bytes | None) -> None:
+        """Write an entry (and the model's bytes, unless already stored): the entry first, the
+        .lat last, so that the .lat is the commit point."""
+        folder = private_folder(self._path(sha, "").parent)
+        atomic_write(folder / f"{sha}.json", entry, mode=FILE_MODE)
+        if data is not None:
+            atomic_write(folder / f"{sha}.lat", data, mode=FILE_MODE)
+
+    def _load_entry(self, sha: str) -> bytes | None:
+        if not self._path(sha, ".lat").is_file():
+            return None
+        try:
+            return self._path(sha, ".json").read_bytes()
+        except FileNotFoundError:
+            return None
 
     def put_mesh(self, mesh: LatticeMesh, session: str | None = None) -> ModelEntry:
         """Encode a LatticeMesh with the codec and store it."""
@@ -152,12 +181,10 @@ class ModelStore:
 
     def entry(self, sha256: str) -> ModelEntry | None:
         """The stored model's entry, or None (also for an entry whose .lat never landed)."""
-        if not is_sha256(sha256) or not self._path(sha256, ".lat").is_file():
+        raw = self._load_entry(sha256) if is_sha256(sha256) else None
+        if raw is None:
             return None
-        try:
-            data = json.loads(self._path(sha256, ".json").read_text())
-        except FileNotFoundError:
-            return None
+        data = json.loads(raw)
         data["sessions"] = tuple(data.get("sessions", ()))
         return ModelEntry(**data)
 
@@ -177,21 +204,51 @@ class ModelStore:
                 private_folder(folder)
         return removed
 
-    def path(self, sha256: str) -> Path | None:
-        """Path of the stored .lat file, or None if unknown."""
+    def read(self, sha256: str) -> bytes | None:
+        """The stored .lat bytes, or None if unknown."""
         if not is_sha256(sha256):
             return None
-        path = self._path(sha256, ".lat")
-        return path if path.exists() else None
+        try:
+            return self._path(sha256, ".lat").read_bytes()
+        except FileNotFoundError:
+            return None
+
+
+class RedisModelStore(ModelStore):
+    """The model store in Redis, so that every process of a cluster has every model: one hash
+    per model (``P:model:<sha256>``: ``lat``, ``entry``), written in one command, so the model
+    and its entry appear together. Blocking calls, like the file store's (worker threads)."""
+
+    def __init__(
+        self,
+        client: Any,
+        prefix: str,
+        *,
+        max_bytes: int = 64 << 20,
+        max_vertices: int = MAX_MODEL_VERTICES,
+        max_faces: int = MAX_MODEL_FACES,
+    ) -> None:
+        self.client = client  # a synchronous redis.Redis
+        self.prefix = prefix
+        self.max_bytes = max_bytes
+        self.max_vertices = max_vertices
+        self.max_faces = max_faces
+
+    def _key(self, sha: str) -> str:
+        return f"{self.prefix}:model:{sha}"
+
+    def _store(self, sha: str, entry: bytes, data: bytes | None) -> None:
+        fields = {"entry": entry} if data is None else {"entry": entry, "lat": data}
+        self.client.hset(self._key(sha), mapping=fields)
+
+    def _load_entry(self, sha: str) -> bytes | None:
+        return self.client.hget(self._key(sha), "entry")
 
     def read(self, sha256: str) -> bytes | None:
-        path = self.path(sha256)
-        return None if path is None else path.read_bytes()
+        return self.client.hget(self._key(sha256), "lat") if is_sha256(sha256) else None
 
-
-#: |coordinate| above which a dense mesh is refused: beyond any anatomy in any unit, and small
-#: enough that the conversion's squared distances stay finite.
-MAX_DENSE_COORD = 1e9
+    def recover(self) -> int:
+        return 0  # one HSET per write: nothing can be half-written
 
 
 def convert_dense(
@@ -199,49 +256,43 @@ def convert_dense(
     fmt: str,
     tolerance: float | None = None,
     max_faces: int | None = None,
+    best_effort: bool = False,
     *,
     progress: Callable[[str, float], None] | None = None,
 ) -> bytes:
     """Turn a dense triangle mesh file (STL/OBJ/PLY) into the bytes of a .lat file.
 
-    Runs as a job (session.jobs), in a process of its own.
+    Runs as a job (session.jobs), in a process of its own. The file is read as ``lattice
+    convert`` reads it (``lattice_core.dense.read_dense``).
 
     Args:
         path: the uploaded file (untrusted content).
         fmt: one of DENSE_FORMATS.
         tolerance, max_faces: passed to ``lattice_core.convert.convert_with_report`` (relative
             RMS wanted, cap on the lattice's triangle count; its defaults when None).
+        best_effort: keep the closest lattice when the tolerance cannot be reached (else the
+            job fails saying the best it reached and why).
         progress: ``progress(stage, fraction)`` as conversion proceeds.
 
     Raises:
-        ModelError when the file does not parse, has no triangles or coordinates beyond
-        MAX_DENSE_COORD, or conversion rejects it.
+        ModelError when the file does not parse, has no triangles, has coordinates that are not
+        finite or too large, the tolerance is not reached (without ``best_effort``), or the
+        conversion rejects it.
     """
     from lattice_core.convert import convert_with_report
+    from lattice_core.dense import read_dense
+    from lattice_core.errors import LatticeMeshError
 
     if fmt not in DENSE_FORMATS:
         raise ModelError(f"format {fmt!r} is not one of {', '.join(DENSE_FORMATS)}")
-    import trimesh
-
     name = f"the uploaded {fmt.upper()} file"
     try:
-        with open(path, "rb") as handle:
-            loaded = trimesh.load(handle, file_type=fmt, force="mesh", process=True)
-        vertices = np.asarray(loaded.vertices, dtype=np.float64)
-        faces = np.asarray(loaded.faces, dtype=np.int64)
-    except Exception as exc:  # trimesh raises many types for bad files
-        raise ModelError(f"{name} does not parse: {exc}") from exc
-    if len(faces) == 0:
-        raise ModelError(f"{name} holds no triangles")
-    bad = ~np.isfinite(vertices).all(axis=1) | (np.abs(vertices) > MAX_DENSE_COORD).any(axis=1)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ModelError(
-            f"{name}: vertex {i} = {vertices[i].tolist()} is not finite or beyond "
-            f"+-{MAX_DENSE_COORD:g} ({int(bad.sum())} such vertices)"
+        dense = read_dense(path, fmt, name=name)
+        result = convert_with_report(
+            dense.vertices, dense.faces, tolerance, max_faces, progress=progress
         )
-    try:
-        result = convert_with_report(vertices, faces, tolerance, max_faces, progress=progress)
-    except ValueError as exc:  # LatticeMeshError included
-        raise ModelError(f"conversion of {name} failed: {exc}") from exc
+    except (LatticeMeshError, ValueError) as exc:
+        raise ModelError(str(exc)) from exc
+    if not result.report.reached and not best_effort:
+        raise ModelError(f"conversion of {name} missed its bound: {result.report.reason}")
     return result.data

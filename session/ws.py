@@ -44,7 +44,7 @@ from session.protocol import (
 )
 from session.room import Room, RoomClosed
 from session.service import SERVER_KEY
-from session.store import SessionNotFound
+from session.store import SessionNotFound, StoreError
 
 if TYPE_CHECKING:
     from session.service import SessionServer
@@ -291,6 +291,9 @@ async def _hello(server: SessionServer, conn: Connection, frame: dict) -> Room |
             frame="hello",
         )
         return None
+    except StoreError as exc:  # the store is unreachable: come back later
+        _fatal(conn, CLOSE_GOING_AWAY, "unavailable", str(exc), frame="hello")
+        return None
     conn.session = claims.session
     conn.participant = claims.participant
     conn.client_id = client
@@ -298,7 +301,7 @@ async def _hello(server: SessionServer, conn: Connection, frame: dict) -> Room |
     conn.expires = claims.expires
     conn.state = ConnState.LIVE
     try:
-        room.attach(conn, claims.name, claims.role, resume)
+        await room.admit(conn, claims.name, claims.role, resume)
     except OpRejected as exc:
         conn.state = ConnState.AWAITING_HELLO
         _fatal(conn, CLOSE_FORBIDDEN, exc.code, exc.message, frame="hello")

@@ -16,10 +16,11 @@ import aiohttp
 import pytest
 
 from clients.client import SessionClient
+from lattice_testkit.synthetic import synthetic_recording
 from replay.format import Recording, RecordingError
 from replay.live import ReplayFollower, replay_position
+from replay.mirror import client_for
 from replay.player import Player
-from replay.synthetic import synthetic_recording
 from session.clock import ManualClock
 from session.ops import OpRejected
 from session.protocol import Limits
@@ -118,7 +119,7 @@ async def test_an_audience_stays_on_the_hosts_moment(tmp_path, lrec):
         assert replay_position(playback, now, recording.duration) == recording.duration
 
         # A local mirror of a follower's player is an ordinary SessionClient.
-        mirror = SessionClient.from_player(audience[1].player)
+        mirror = client_for(audience[1].player)
         await mirror.connect()
         assert mirror.scene_hash() == audience[1].player.scene_hash()
         await mirror.close()
@@ -188,6 +189,7 @@ async def test_replay_http_api(tmp_path, lrec):
         await running.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_lattice_replay_serve(tmp_path, lrec):
     path = tmp_path / "talk.lrec"
@@ -196,7 +198,7 @@ async def test_lattice_replay_serve(tmp_path, lrec):
     proc = await asyncio.create_subprocess_exec(
         sys.executable,
         "-m",
-        "lattice_core.cli",
+        "lattice_cli",
         "replay",
         str(path),
         "--serve",

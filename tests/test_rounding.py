@@ -1,4 +1,4 @@
-"""The design note's test plan (lattice-surface.md section 5), tests 1-11, with its tolerances."""
+"""The test plan of docs/rounding.md §7, tests 1-11, with its tolerances."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pytest
 import scipy.sparse as sp
 
 import lattice_core as lc
-from tests import doo_sabin, shapes
+from lattice_testkit import doo_sabin, shapes
+from lattice_testkit.shapes import ALL, CLOSED, OPEN
 from tests.conftest import SHARED_DATA
-from tests.shapes import ALL, CLOSED, OPEN
 
 RNG_SEED = 20261214
 
@@ -73,6 +73,7 @@ def test_regular_region_is_the_biquadratic_bspline():
     assert np.abs(gregory_points - expected).max() <= 1e-12 * mesh.diagonal
 
 
+@pytest.mark.slow
 def test_regular_region_matches_refined_limit_points():
     mesh = shapes.jittered(shapes.torus(8, 6), 0.05)
     vertices, faces = mesh.vertices, [f.tolist() for f in mesh.faces]
@@ -194,7 +195,7 @@ DS_DEVIATION = {
     "open_box": (4, 1.190e-3, 1.79),  # 1.18e-3 / 1.8
     "open_grid_5x5": (4, 3.041e-5, 0.28),  # 2.4e-5 / 0.4
     "icosahedron_with_hole": (4, 4.403e-4, 4.04),  # 3.9e-4 / 3.2
-    # Inherent to the note's construction, not a bug (checked against an independent rebuild of
+    # Inherent to the construction, not a bug (checked against an independent rebuild of
     # the control points and a level-8 DS reference): at sharp corners with short edges, V-faces
     # are strongly non-planar (mode-2 Fourier content ~0.5 of mode 1), which the Gregory
     # boundary cubics see only through their mode-1 handles. Worst: the curve from the E-face
@@ -216,6 +217,7 @@ def _refined_limit_samples(surface: lc.LatticeSurface, extra_levels: int):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(DS_DEVIATION))
 def test_deviation_from_doo_sabin_limit(name):
     mesh = ALL[name]()
@@ -574,6 +576,7 @@ def _corners_collapsed() -> lc.LatticeMesh:
     [_sharp_rim_prism, _corners_collapsed, shapes.open_box, shapes.torus_triangles],
     ids=["sharp rim prism", "collapsed corners", "open box", "torus with triangles"],
 )
+@pytest.mark.slow
 def test_single_precision_tessellation_matches_the_reference(make):
     # The float32 path has its own frame tests (per-patch bounds in single precision); it
     # must settle the same degenerate, crease and boundary frames as the reference does.

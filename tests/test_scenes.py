@@ -125,7 +125,7 @@ async def test_the_scenes_are_built_once_with_their_anatomy(tmp_path):
 
 def _lattice(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "lattice_core.cli", *args],
+        [sys.executable, "-m", "lattice_cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -149,7 +149,7 @@ async def test_lattice_demo_serves_the_scenes_and_prints_their_links(tmp_path):
     proc = await asyncio.create_subprocess_exec(
         sys.executable,
         "-m",
-        "lattice_core.cli",
+        "lattice_cli",
         "demo",
         "--scene",
         "all",

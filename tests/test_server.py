@@ -732,6 +732,7 @@ async def test_sessions_over_http(running, http):
 # -- SIGKILL during a burst ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.asyncio
 async def test_sigkill_during_burst_keeps_every_acked_op(tmp_path):
     data = tmp_path / "data"

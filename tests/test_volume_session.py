@@ -374,7 +374,7 @@ async def test_a_reconstruction_the_volume_cannot_give_fails_with_the_reason(run
 async def test_lattice_volume_attaches_a_dicom_folder_and_refuses_a_bad_file(
     tmp_path, running, capsys
 ):
-    from lattice_core.cli import main
+    from lattice_cli import main
     from tests.test_volume_readers import write_series
 
     samples = np.random.default_rng(1).normal(0, 200, (12, 10, 6)).astype(np.float32)

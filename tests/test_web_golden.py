@@ -23,7 +23,7 @@ import pytest
 
 import lattice_core as lc
 from lattice_core import codec
-from tests.web_support import WEB, node_executable, static_server
+from lattice_testkit.web import WEB, node_executable, static_server
 
 FROZEN = Path(__file__).resolve().parent / "golden" / "v1"
 SURFACES = FROZEN / "surfaces"
@@ -135,6 +135,7 @@ def test_node_port_matches_golden():
         assert re.search(rf"^ +ok \d+ - {re.escape(name)}$", run.stdout, re.M), name
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 @pytest.mark.asyncio(loop_scope="session")
 async def test_chromium_port_matches_golden(browser):

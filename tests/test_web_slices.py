@@ -13,9 +13,9 @@ import pytest_asyncio
 from PIL import Image
 
 from lattice_core.volume import head_phantom, write_nrrd
+from lattice_testkit.web import WEB
 from session.server import ServerConfig, start_server
 from tests.test_web_app import until
-from tests.web_support import WEB
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
 

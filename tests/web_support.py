@@ -1,4 +1,5 @@
-"""Shared pieces of the web-client tests and bench/web.py: node, chromium, static serving.
+"""Shared pieces of the web-client tests: the chromium fixture (the browser settings, node and
+the static server are in lattice_testkit.web, which bench/web.py uses too).
 
 The golden vectors the JavaScript port is checked against are frozen in tests/golden/v1
 (written once by tests/golden/make_golden.py).
@@ -6,37 +7,15 @@ The golden vectors the JavaScript port is checked against are frozen in tests/go
 
 from __future__ import annotations
 
-import mimetypes
-import os
-import shutil
-from contextlib import asynccontextmanager
 from pathlib import Path
 
 import pytest
 import pytest_asyncio
-from aiohttp import web
 
-REPO = Path(__file__).resolve().parents[1]
-WEB = REPO / "clients" / "web"
-CHROMIUM = os.environ.get("CHROMIUM_PATH", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
+from lattice_testkit.web import CHROMIUM, CHROMIUM_ARGS
 
 
-def node_executable() -> str | None:
-    return shutil.which("node")
-
-
-# -- browser and static serving --------------------------------------------------------------
+# -- browser ---------------------------------------------------------------------------------
 @pytest_asyncio.fixture(scope="session", loop_scope="session")
 async def browser():
     """One headless Debian Chromium for every browser test of the run (see environment.md)."""
@@ -52,22 +31,3 @@ async def browser():
             yield instance
         finally:
             await instance.close()
-
-
-@asynccontextmanager
-async def static_server(folders: dict[str, Path]):
-    """Serve folders (URL prefix -> directory) on 127.0.0.1:0; yields the base URL."""
-    mimetypes.add_type("text/javascript", ".js")
-    mimetypes.add_type("text/javascript", ".mjs")
-    app = web.Application()
-    for prefix, folder in folders.items():
-        app.router.add_static(prefix, folder, follow_symlinks=True)
-    runner = web.AppRunner(app)
-    await runner.setup()
-    site = web.TCPSite(runner, "127.0.0.1", 0)
-    await site.start()
-    port = site._server.sockets[0].getsockname()[1]
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        await runner.cleanup()

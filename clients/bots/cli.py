@@ -1,5 +1,5 @@
 """``lattice bots``: run scripted bot clients against a session server (registered in
-lattice_core/cli.py's COMMANDS).
+pyproject.toml's ``lattice.commands`` entry points).
 
     lattice bots URL --data DIR --scenario NAME --clients N [--sessions M] --duration S
                      [--json] [--plot out.png] [--token T]
@@ -19,8 +19,9 @@ import json
 import sys
 from pathlib import Path
 
-from clients.bots.bot import options_for
-from clients.bots.runner import TARGETS, RunConfig, RunError, run
+from clients.bots.config import TARGETS, RunConfig, RunError
+from clients.bots.options import options_for
+from clients.bots.runner import run
 from clients.bots.scenarios import SCENARIOS
 
 _OPTION_FLAGS = (
@@ -43,6 +44,7 @@ _OPTION_FLAGS = (
 
 
 def add_bots(parser: argparse.ArgumentParser) -> None:
+    """run scripted bot clients against a server (load test)"""
     parser.add_argument("url", metavar="URL", help="server base URL, e.g. http://127.0.0.1:8765")
     auth = parser.add_mutually_exclusive_group(required=True)
     auth.add_argument("--data", type=Path, help="the server's data dir (mints tokens locally)")

@@ -18,7 +18,6 @@ from lattice_core.volume.nrrd import read_nrrd, write_nrrd
 from lattice_core.volume.phantom import HeadGeometry, head_phantom
 from lattice_core.volume.readers import read_volume
 from lattice_core.volume.reconstruct import (
-    ConversionUnavailable,
     DenseSurface,
     reconstruct,
     reconstruct_surface,
@@ -34,7 +33,6 @@ __all__ = [
     "MAX_VOLUME_BYTES",
     "ContourSlice",
     "ContourStack",
-    "ConversionUnavailable",
     "DenseSurface",
     "HeadGeometry",
     "Progress",

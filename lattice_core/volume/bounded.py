@@ -11,6 +11,7 @@ naming the file, the claim and the limit.
 from __future__ import annotations
 
 import bz2
+import io
 import math
 import zlib
 from collections.abc import Iterator
@@ -71,8 +72,11 @@ def data_file(header: Path, name: str) -> Path:
     it must still be inside that (resolved) folder, so a header cannot make a reader pull in
     ``/etc/passwd`` or ``../../secret`` as samples. Raises VolumeError otherwise.
     """
-    folder = header.parent.resolve()
-    target = (header.parent / name).resolve()
+    try:
+        folder = header.parent.resolve()
+        target = (header.parent / name).resolve()
+    except (OSError, ValueError) as exc:  # a NUL byte, a symlink loop
+        raise VolumeError(f"{header}: data file {name!r} cannot be resolved: {exc}") from exc
     if Path(name).is_absolute() or not target.is_relative_to(folder) or target == folder:
         raise VolumeError(
             f"{header}: data file {name!r} is outside the header's folder {folder} "
@@ -81,7 +85,7 @@ def data_file(header: Path, name: str) -> Path:
     return target
 
 
-def read_into(handle: BinaryIO, out: memoryview) -> int:
+def read_into(handle: io.BufferedIOBase, out: memoryview) -> int:
     """Fill ``out`` (a byte view) from ``handle``; returns the bytes read (fewer at end of file)."""
     filled = 0
     while filled < len(out):

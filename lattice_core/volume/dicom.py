@@ -11,9 +11,11 @@ log. Messages name files by the path the caller gave and series by their SeriesN
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import zipfile
-from collections.abc import Iterator
+import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +28,9 @@ from lattice_core.volume.data import Progress, Volume, VolumeError, report
 _SPACING_RTOL = 0.02
 # Geometry attributes that must agree across the slices of one series.
 _ORIENTATION_ATOL = 1e-4
+# What pydicom raises when a crafted element's value does not convert (unknown VR, bad number).
+_ATTRIBUTE_ERRORS = (NotImplementedError, ValueError, TypeError, AttributeError, KeyError,
+                     IndexError, OverflowError)  # fmt: skip
 #: Most slices one series may span (missing slices included): far beyond any scanner's stack, and
 #: it keeps a single stray position (z = 1e12) from turning into billions of slots.
 MAX_SLICES = 1 << 16
@@ -76,48 +81,69 @@ def read_dicom(
         over ``max_bytes``; undecodable pixel data.
     """
     import pydicom
-    from pydicom.errors import InvalidDicomError
+    from pydicom.config import disable_value_validation
+    from pydicom.errors import BytesLengthException, InvalidDicomError
 
     source = Path(source)
     max_bytes = check_max_bytes(max_bytes)
-    datasets = []
-    skipped = 0
-    held = 0  # bytes of the DICOM files kept for assembly
-    with contextlib.ExitStack() as stack:
-        entries = list(_entries(source, stack, max_bytes))
-        for n, (name, payload) in enumerate(entries):
-            report(progress, "read DICOM", n / max(1, len(entries)))
-            raw = payload()
-            try:
-                ds = pydicom.dcmread(io.BytesIO(raw), force=False)
-            except (InvalidDicomError, EOFError, OSError, ValueError, TypeError, AttributeError):
-                skipped += 1
-                continue
-            if "PixelData" not in ds or "ImagePositionPatient" not in ds:
-                skipped += 1
-                continue
-            held += len(raw)
-            if held > max_bytes:
-                raise VolumeError(
-                    f"{source}: its DICOM images hold more than {format_bytes(max_bytes)} "
-                    "(max_bytes)"
-                )
-            datasets.append((name, ds))
-    if not datasets:
-        raise VolumeError(f"{source}: no DICOM image with ImagePositionPatient found")
+    # Value validation off: pydicom would warn about odd values, and its warnings quote them
+    # (names, UIDs); what this reader needs is checked here, the rest is never read.
+    with disable_value_validation():
+        datasets = []
+        skipped = 0
+        held = 0  # bytes of the DICOM files kept for assembly
+        with contextlib.ExitStack() as stack:
+            entries = list(_entries(source, stack, max_bytes))
+            for n, (name, payload) in enumerate(entries):
+                report(progress, "read DICOM", n / max(1, len(entries)))
+                try:
+                    raw = payload()
+                except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:
+                    raise VolumeError(f"{name}: cannot be read: {exc}") from exc
+                try:
+                    ds = pydicom.dcmread(io.BytesIO(raw), force=False)
+                except (
+                    InvalidDicomError,
+                    BytesLengthException,
+                    EOFError,
+                    OSError,
+                    *_ATTRIBUTE_ERRORS,
+                ):
+                    skipped += 1
+                    continue
+                if "PixelData" not in ds or "ImagePositionPatient" not in ds:
+                    skipped += 1
+                    continue
+                held += len(raw)
+                if held > max_bytes:
+                    raise VolumeError(
+                        f"{source}: its DICOM images hold more than {format_bytes(max_bytes)} "
+                        "(max_bytes)"
+                    )
+                datasets.append((name, ds))
+        if not datasets:
+            raise VolumeError(f"{source}: no DICOM image with ImagePositionPatient found")
 
-    groups: dict[str, list] = {}
-    for name, ds in datasets:
-        groups.setdefault(str(ds.get("SeriesInstanceUID", "")), []).append((name, ds))
-    chosen = _choose_series(source, groups, series)
-    volume = _assemble(source, chosen, fill_missing, skipped, progress, max_bytes)
+        try:
+            groups: dict[str, list] = {}
+            for name, ds in datasets:
+                groups.setdefault(str(ds.get("SeriesInstanceUID", "")), []).append((name, ds))
+            chosen = _choose_series(source, groups, series)
+            volume = _assemble(source, chosen, fill_missing, skipped, progress, max_bytes)
+        except VolumeError:
+            raise
+        except (*_ATTRIBUTE_ERRORS, BytesLengthException) as exc:  # pydicom converts on access
+            raise VolumeError(f"{source}: a DICOM attribute cannot be read: {exc}") from exc
     report(progress, "read DICOM", 1.0)
     return volume
 
 
+Loader = Callable[[], bytes]
+
+
 def _entries(
     source: Path, stack: contextlib.ExitStack, max_bytes: int
-) -> Iterator[tuple[str, object]]:
+) -> Iterator[tuple[str, Loader]]:
     """(name, loader) pairs for every candidate file, in a stable order; ``stack`` closes the
     archive once the loaders have run. A zip member declaring more than ``max_bytes`` is refused
     before it is inflated (zipfile stops inflating at the declared size)."""
@@ -138,7 +164,7 @@ def _entries(
                     f"{format_bytes(info.file_size)}; the limit is {format_bytes(max_bytes)} "
                     "(max_bytes)"
                 )
-            yield f"{source}:{info.filename}", (lambda i=info: archive.read(i))
+            yield f"{source}:{info.filename}", functools.partial(archive.read, info)
     elif source.is_file():
         yield str(source), source.read_bytes
     else:

@@ -83,7 +83,7 @@ def read_metaimage(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Vo
                                        default=[1, 0, 0, 0, 1, 0, 0, 0, 1]))  # fmt: skip
 
     flat = np.empty(nbytes // dtype.itemsize, dtype=dtype)
-    _read_data(path, fields, header_end, memoryview(flat).cast("B"))
+    _read_data(path, fields, header_end, flat.data.cast("B"))
     data = flat.reshape(dims[::-1]).transpose(2, 1, 0)
     data = data.astype(dtype.newbyteorder("="), copy=False)
     affine = np.eye(4)

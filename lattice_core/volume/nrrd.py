@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lattice_core.atomic import atomic_write
 from lattice_core.volume.bounded import (
     MAX_VOLUME_BYTES,
     check_claim,
@@ -30,7 +31,7 @@ from lattice_core.volume.bounded import (
 )
 from lattice_core.volume.data import Volume, VolumeError
 
-_TYPES = {
+_TYPES: dict[np.dtype, tuple[str, ...]] = {
     np.dtype(np.int8): ("signed char", "int8", "int8_t", "char"),
     np.dtype(np.uint8): ("uchar", "unsigned char", "uint8", "uint8_t"),
     np.dtype(np.int16): ("short", "short int", "signed short", "signed short int", "int16",
@@ -85,7 +86,10 @@ def read_nrrd(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume:
             fields, data_start, list_lines = _parse_header(path, handle)
     except OSError as exc:
         raise VolumeError(f"{path}: cannot read: {exc}") from exc
-    dimension = int(_field(fields, "dimension", path))
+    dimensions = _ints(fields, "dimension", path)
+    if len(dimensions) != 1:
+        raise VolumeError(f"{path}: 'dimension: {fields['dimension']}' is not one integer")
+    dimension = dimensions[0]
     sizes = _ints(fields, "sizes", path)
     if len(sizes) != dimension:
         raise VolumeError(f"{path}: 'sizes' has {len(sizes)} values for dimension {dimension}")
@@ -122,7 +126,7 @@ def read_nrrd(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume:
         raise VolumeError(f"{path}: {count} samples cannot be split over {n_files} data files")
     per_file = count // n_files
     values = np.empty(count, dtype=dtype)
-    samples = memoryview(values).cast("B")
+    samples = values.data.cast("B")
     step = per_file * dtype.itemsize
     for index, name in enumerate(names):
         file = path if name is None else data_file(path, name)
@@ -194,11 +198,12 @@ def write_nrrd(
             {"raw": ".raw", "gzip": ".raw.gz", "bzip2": ".raw.bz2"}[encoding]
         )
         lines.append(f"data file: {data_path.name}")
-        path.write_text("\n".join(lines) + "\n", encoding="ascii")
-        data_path.write_bytes(payload)
+        # The data first, so that a header on disk never names a missing or partial data file.
+        atomic_write(data_path, payload)
+        atomic_write(path, ("\n".join(lines) + "\n").encode("ascii"))
         written.append(data_path)
     else:
-        path.write_bytes(("\n".join(lines) + "\n\n").encode("ascii") + payload)
+        atomic_write(path, ("\n".join(lines) + "\n\n").encode("ascii") + payload)
     return written
 
 

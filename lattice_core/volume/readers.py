@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import math
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -139,7 +141,8 @@ def read_nifti(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume
     max_bytes = check_max_bytes(max_bytes)
     _check_nifti_header(path, max_bytes)
     try:
-        image = nib.load(str(path))
+        # A NIfTI or Analyze image (nibabel types load() as its file-based base class).
+        image: Any = nib.load(str(path))
         data = np.asanyarray(image.dataobj)
     except Exception as exc:  # nibabel raises ImageFileError, ValueError, OSError, zlib errors
         raise VolumeError(f"{path}: cannot read NIfTI/Analyze image: {exc}") from exc
@@ -149,7 +152,11 @@ def read_nifti(path: str | Path, *, max_bytes: int = MAX_VOLUME_BYTES) -> Volume
     header = image.header
     metadata: dict = {"format": "NIfTI" if "nifti" in type(image).__name__.lower() else "Analyze"}
     if hasattr(header, "get_xyzt_units"):
-        unit = header.get_xyzt_units()[0]
+        try:
+            unit = header.get_xyzt_units()[0]
+        except KeyError as exc:
+            code = int(header["xyzt_units"])
+            raise VolumeError(f"{path}: xyzt_units={code} is not a NIfTI unit code") from exc
         if unit not in _NIFTI_UNITS_MM:
             raise VolumeError(f"{path}: spatial unit {unit!r} is not supported")
         affine[:3, :] *= _NIFTI_UNITS_MM[unit]
@@ -177,6 +184,7 @@ def _check_nifti_header(path: Path, max_bytes: int) -> None:
             if size not in (348, 540) or len(block) < size:
                 raise VolumeError(f"{header_path}: not a NIfTI/Analyze header (sizeof_hdr={size})")
             magic = block[344:347] if size == 348 else block[4:7]
+            klass: type[nib.AnalyzeHeader]
             if size == 540:
                 klass = nib.Nifti2Header
             elif magic in (b"n+1", b"ni1"):
@@ -267,11 +275,11 @@ def read_npy(
                 )
             handle.seek(start)
             flat = np.empty(math.prod(shape), dtype=dtype)
-            read_into(handle, memoryview(flat).cast("B"))
+            read_into(handle, flat.data.cast("B"))
     except VolumeError:
         raise
-    except (OSError, ValueError) as exc:
-        raise VolumeError(f"{path}: cannot read .npy: {exc}") from exc
+    except Exception as exc:  # numpy parses the header dict with ast: ValueError, SyntaxError,
+        raise VolumeError(f"{path}: cannot read .npy: {exc}") from exc  # tokenize.TokenError...
     data = flat.reshape(shape, order="F" if fortran else "C")
     return Volume(data, spacing_affine(spacing), "unknown", {"format": "npy"})
 
@@ -279,7 +287,7 @@ def read_npy(
 def read_raw(
     path: str | Path,
     *,
-    shape: tuple[int, int, int] | None,
+    shape: Sequence[int] | None,
     dtype: str | None,
     spacing: tuple[float, float, float] | None,
     max_bytes: int = MAX_VOLUME_BYTES,
