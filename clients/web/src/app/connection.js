@@ -1,16 +1,23 @@
-// The session connection (docs/protocol.md): hello/welcome, snapshot or resumed tail, ops and
-// acks with exactly-once resends, the ephemeral lane, clock sync and automatic reconnect with
-// full-jitter exponential backoff. It keeps the scene mirror and tells its owner what changed.
+// The session connection (docs/protocol.md): hello/welcome, snapshot or resumed tail, the
+// models sent inline after the first snapshot, ops and acks with exactly-once resends, the
+// ephemeral lane, clock sync and automatic reconnect with full-jitter exponential backoff. It
+// keeps the scene mirror and tells its owner what changed. Its first socket is the one boot.js
+// opened while the page loaded, when there is one.
 
 import { decode, encode } from "@msgpack/msgpack";
 
+import { bootParts, clientId } from "./link.js";
 import { applyOp, sceneFromWire } from "./scene.js";
 
-/** Close codes after which reconnecting cannot help (protocol section 9). */
-const FINAL_CLOSES = new Set([1000, 1009, 4001, 4002, 4003, 4004]);
+/** Close codes after which reconnecting cannot help (protocol section 9), until the welcome
+ * names the server's own (`fatal_close_codes`). */
+const FINAL_CLOSES = [1000, 1009, 4001, 4002, 4003, 4004];
 const BACKOFF_BASE = 0.25;
 const BACKOFF_CAP = 10;
 const MAX_UNACKED = 512;
+/** How long after the snapshot the models frame may take before the models are fetched (a
+ * server that ignores `inline_models` sends none; ops may come before it). */
+const INLINE_WAIT_MS = 3000;
 
 /**
  * @typedef {import("./scene.js").Scene} Scene
@@ -21,7 +28,27 @@ const MAX_UNACKED = 512;
  * @property {(frame: any) => void} eph
  * @property {(status: Status, detail: string) => void} status
  * @property {(code: string, message: string) => void} error  errors not tied to an op
+ *
+ * @typedef {import("./link.js").EarlySocket} EarlySocket
  */
+
+/**
+ * The socket boot.js opened for this url and token, once (null if there is none, or if it is
+ * for another link).
+ * @param {string} url
+ * @param {string} token
+ * @returns {EarlySocket | null}
+ */
+function takeEarlySocket(url, token) {
+  const parts = bootParts();
+  const early = parts.socket;
+  parts.socket = null;
+  if (!early || early.url !== url || early.token !== token) {
+    early?.ws.close(1000);
+    return null;
+  }
+  return early;
+}
 
 /** A refused op or a lost connection, with the protocol's error code. */
 export class OpError extends Error {
@@ -46,7 +73,7 @@ export class Connection {
     this.url = url;
     this.token = token;
     this.listener = listener;
-    this.client = `web-${Math.random().toString(36).slice(2, 10)}`;
+    this.client = clientId();
     /** @type {Scene | null} */
     this.scene = null;
     this.epoch = -1;
@@ -65,7 +92,34 @@ export class Connection {
     this.ws = null;
     /** @type {ReturnType<typeof setTimeout> | undefined} */
     this.timer = undefined;
+    /** @type {Set<number>} */
+    this.fatal = new Set(FINAL_CLOSES);
+    /** @type {Map<string, Uint8Array>} models the server sent inline, until they are taken */
+    this.inlined = new Map();
+    /** Settles when the models frame this connection asked for has arrived (or cannot). */
+    this.inlineSettled = Promise.resolve();
+    /** @type {() => void} */
+    this.settleInline = () => {};
     this.open();
+  }
+
+  /**
+   * A model's .lat bytes if the server sent them inline: waits for the models frame when one is
+   * due; null when the model was not among them (fetch it). Each is handed out once.
+   * @param {string} sha
+   * @returns {Promise<Uint8Array | null>}
+   */
+  async inlineModel(sha) {
+    await this.inlineSettled;
+    const data = this.inlined.get(sha) ?? null;
+    this.inlined.delete(sha);
+    return data;
+  }
+
+  /** The next hello asks for the models inline (the first one only: later we have them). */
+  expectInline() {
+    this.settleInline();
+    this.inlineSettled = new Promise((resolve) => (this.settleInline = () => resolve(undefined)));
   }
 
   /** Server time now (s), from the best clock-sync sample. */
@@ -80,18 +134,53 @@ export class Connection {
 
   open() {
     this.listener.status(this.attempt ? "reconnecting" : "connecting", "");
+    const early = this.attempt === 0 && !this.scene ? takeEarlySocket(this.url, this.token) : null;
+    if (early) {
+      this.adopt(early);
+      return;
+    }
     const ws = new WebSocket(this.url);
     ws.binaryType = "arraybuffer";
     this.ws = ws;
+    const inline = !this.scene;
+    if (inline) this.expectInline();
     ws.onopen = () => {
       const resume = this.scene ? [this.epoch, this.seq] : null;
-      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume });
+      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume, inline_models: inline });
     };
+    this.listen(ws);
+  }
+
+  /** @param {WebSocket} ws */
+  listen(ws) {
     ws.onmessage = (event) => {
       if (!(event.data instanceof ArrayBuffer)) return;
       this.receive(decode(new Uint8Array(event.data)));
     };
     ws.onclose = (event) => this.lost(event.code, event.reason);
+  }
+
+  /**
+   * Take over boot.js's socket: its hello (with inline models) is sent or about to be; what it
+   * received so far is handled after the owner's constructor has returned, then the rest as it
+   * comes.
+   * @param {EarlySocket} early
+   */
+  adopt(early) {
+    this.client = early.client;
+    this.ws = early.ws;
+    this.expectInline();
+    queueMicrotask(() => {
+      for (const data of early.messages.splice(0)) {
+        try {
+          this.receive(decode(new Uint8Array(data)));
+        } catch (err) {
+          reportError(err); // as a throwing onmessage would, without losing the rest
+        }
+      }
+      if (early.closed) this.lost(early.closed.code, early.closed.reason);
+      else this.listen(early.ws);
+    });
   }
 
   /** @param {any} frame */
@@ -104,6 +193,7 @@ export class Connection {
     switch (f.t) {
       case "welcome":
         this.welcome = f;
+        if (Array.isArray(f.fatal_close_codes)) this.fatal = new Set(f.fatal_close_codes);
         this.head = f.head;
         this.attempt = 0;
         if (f.mode === "snapshot") this.seq = 0;
@@ -114,10 +204,17 @@ export class Connection {
         for (const [cseq, entry] of this.pending) this.send({ t: "op", cseq, op: entry.op });
         break;
       case "snapshot":
+        setTimeout(this.settleInline, INLINE_WAIT_MS);
         this.scene = sceneFromWire(f.scene);
         this.epoch = f.epoch;
         this.seq = f.seq;
         this.listener.scene(this.scene, null);
+        break;
+      case "models":
+        for (const entry of Array.isArray(f.models) ? f.models : []) {
+          if (typeof entry?.sha256 === "string" && entry.data instanceof Uint8Array) this.inlined.set(entry.sha256, entry.data);
+        }
+        this.settleInline();
         break;
       case "ops": {
         if (!this.scene) return;
@@ -204,7 +301,8 @@ export class Connection {
    */
   lost(code, reason) {
     this.ws = null;
-    if (this.closed || FINAL_CLOSES.has(code)) {
+    this.settleInline(); // no models frame on this connection any more: fetch them
+    if (this.closed || this.fatal.has(code)) {
       this.closed = true;
       for (const entry of this.pending.values()) entry.reject(new OpError("closed", reason || `closed (${code})`));
       this.pending.clear();

@@ -3,10 +3,10 @@
 // host, reconstructing a structure of the volume into the session with the job's progress.
 //
 // A slider streams `volume.slice` while it is dragged, at most every SLIDE_MS (every client
-// follows the presenter's plane as it moves), and once more on release.
+// follows the presenter's plane as it moves), and once more on release. Each control names the
+// op it sends (data-op), which enables it for the roles the welcome's permissions allow.
 
 import { AXES, indexAxis, volumesOf } from "../optypes/volumes.js";
-import { mayStage } from "../permissions.js";
 import { $, el, fill, toast } from "../ui.js";
 
 /** Milliseconds between two `volume.slice` ops while a slider is dragged. */
@@ -77,14 +77,16 @@ export function volumesPanel(app) {
     const rows = AXES.map((axis) => {
       const slice = volume.slices[axis];
       const count = volume.shape[indexAxis(volume, axis)];
-      const shown = el("input", { type: "checkbox", checked: slice.shown, className: "stage", title: `show the ${axis} plane` });
+      const shown = el("input", { type: "checkbox", checked: slice.shown, title: `show the ${axis} plane` });
+      shown.dataset.op = "volume.slice";
       shown.onchange = () =>
         (shown.checked ? app.api.showSlice(id, axis, slice.index) : app.api.hideSlice(id, axis)).catch(() => app.panels.update());
       const key = `${id}/${axis}`;
       const range = el("input", {
         type: "range", min: "0", max: String(count - 1), step: "1", value: String(slice.index),
-        className: "stage", title: `${axis} slice`, id: `slice-${id}-${axis}`,
+        title: `${axis} slice`, id: `slice-${id}-${axis}`,
       });
+      range.dataset.op = "volume.slice";
       const label = el("span", { className: "muted count" }, `${slice.index + 1}/${count}`);
       range.oninput = () => {
         dragging.add(key);
@@ -101,7 +103,8 @@ export function volumesPanel(app) {
     /** @type {[string, [number, number]][]} */
     const choices = [...volume.presets, ["default", volume.defaultWindow]];
     const presets = choices.map(([name, [window, level]]) => {
-      const button = el("button", { type: "button", className: "stage", title: `window ${window}, level ${level}` }, name.replace("_", " "));
+      const button = el("button", { type: "button", title: `window ${window}, level ${level}` }, name.replace("_", " "));
+      button.dataset.op = "volume.window";
       button.onclick = () => app.api.setWindow(id, window, level).catch(() => {});
       return button;
     });
@@ -111,15 +114,18 @@ export function volumesPanel(app) {
     if (skin) {
       const [node, props] = skin;
       const opacity = el("input", { type: "range", min: "0", max: "1", step: "0.05", value: String(props.opacity), className: "edit", title: "skin opacity" });
+      opacity.dataset.op = "node.opacity";
       opacity.onchange = () => app.api.setOpacity(node, Number(opacity.value)).catch(() => app.panels.update());
       items.push(el("div", { className: "row" }, el("span", {}, `${props.name || node} opacity`), opacity));
     }
-    if (mayStage(app.role)) {
-      const how = el("select", { id: `rec-how-${id}`, className: "stage" },
+    // A reconstruction ends in the requester's node.add: offered to those who may send one.
+    if (app.permissions.mayApply(app.role, "node.add")) {
+      const how = el("select", { id: `rec-how-${id}` },
         el("option", { value: "bone" }, "bone"), el("option", { value: "skin" }, "skin"),
         el("option", { value: "threshold" }, "threshold"));
-      const level = el("input", { id: `rec-level-${id}`, type: "number", value: String(round(axial.level)), className: "stage", title: "iso level" });
-      const go = el("button", { type: "button", className: "stage" }, "Reconstruct");
+      const level = el("input", { id: `rec-level-${id}`, type: "number", value: String(round(axial.level)), title: "iso level" });
+      const go = el("button", { type: "button" }, "Reconstruct");
+      for (const control of [how, level, go]) control.dataset.op = "node.add";
       go.onclick = () => reconstruct(id, volume).catch((err) => {
         jobText = "";
         toast(err.message ?? String(err));
