@@ -15,7 +15,8 @@ this script writes, and in scenes/assets/NOTICE.md):
   origin. Models reconstructed from it share that frame.
 - ``ct_skin.lat``, ``ct_bone.lat``: reconstructed from ``headsq.nrrd`` at the iso levels of
   VTK's medical examples (skin 500, bone 1150), the largest component each; the skin at half
-  the usual tolerance (its thin air passages).
+  the usual tolerance (its thin air passages), the bone without Taubin smoothing (its thin
+  plates).
 - ``mandible.lat``: the ArtiSynth mandible with its teeth (one closed surface), at half the
   usual tolerance (the teeth).
 - ``maxilla.lat`` and ``upper_teeth.lat``: the ArtiSynth maxilla split by component: its 14
@@ -61,6 +62,10 @@ TOLERANCE = 1e-3  # relative RMS of a conversion (the converter's default) ...
 #: the mandible, would melt into the bone at 1e-3.
 SKIN_TOLERANCE = 5e-4
 MANDIBLE_TOLERANCE = 5e-4
+#: Taubin iterations of the CT surfaces before conversion: the library's default (10) for the
+#: skin; none for the bone, whose thin plates near the jaw joints smoothing moves by up to 2.5
+#: voxels (tests/test_volume_alignment.py): the conversion smooths the voxel terraces instead.
+SKIN_SMOOTHING, BONE_SMOOTHING = 10, 0
 
 
 def _say(line: str) -> None:
@@ -101,17 +106,19 @@ def build_headsq(shared: Path, out: Path) -> dict:
     }
 
 
-def _reconstruct(out: Path, name: str, level: float, tolerance: float) -> dict:
+def _reconstruct(out: Path, name: str, level: float, tolerance: float, smoothing: int) -> dict:
     from lattice_core.volume import read_volume
     from lattice_core.volume.reconstruct import reconstruct_with_report
 
     volume = read_volume(out / "headsq.nrrd")
-    result = reconstruct_with_report(volume, threshold=level, tolerance=tolerance)
+    result = reconstruct_with_report(
+        volume, threshold=level, tolerance=tolerance, smoothing=smoothing
+    )
     (out / name).write_bytes(result.data)
     report = result.report
     return {
         "made_from": {"headsq.nrrd": _sha256(out / "headsq.nrrd")},
-        "how": f"threshold {level:g}, largest component, marching cubes, Taubin 10, "
+        "how": f"threshold {level:g}, largest component, marching cubes, Taubin {smoothing}, "
         f"converted at tolerance {tolerance:g}",
         "rel_rms": report.rel_rms,
         "license": "VTKData_Copyright.txt",
@@ -236,8 +243,12 @@ def build_track(shared: Path, out: Path) -> dict:
 #: volume asset).
 BUILDERS: dict[str, Callable[[Path, Path], dict]] = {
     "headsq.nrrd": build_headsq,
-    "ct_skin.lat": lambda shared, out: _reconstruct(out, "ct_skin.lat", SKIN_LEVEL, SKIN_TOLERANCE),
-    "ct_bone.lat": lambda shared, out: _reconstruct(out, "ct_bone.lat", BONE_LEVEL, TOLERANCE),
+    "ct_skin.lat": lambda shared, out: _reconstruct(
+        out, "ct_skin.lat", SKIN_LEVEL, SKIN_TOLERANCE, SKIN_SMOOTHING
+    ),
+    "ct_bone.lat": lambda shared, out: _reconstruct(
+        out, "ct_bone.lat", BONE_LEVEL, TOLERANCE, BONE_SMOOTHING
+    ),
     "mandible.lat": build_mandible,
     "maxilla.lat": build_maxilla,
     "upper_teeth.lat": build_upper_teeth,
