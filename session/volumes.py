@@ -33,7 +33,7 @@ from lattice_core.volume.data import Volume, VolumeError
 from session.models import FILE_MODE, is_sha256, private_folder
 
 #: Sample types a stored volume may have (what the readers produce).
-DTYPES = ("<i1", "|i1", "|u1", "<i2", "<u2", "<i4", "<u4", "<f4", "<f8")
+DTYPES = ("|i1", "|u1", "<i2", "<u2", "<i4", "<u4", "<f4", "<f8")
 _OPEN_VOLUMES = 8  # memory maps kept open
 
 Progress = Callable[[str, float], None]

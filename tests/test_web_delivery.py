@@ -12,9 +12,10 @@ import msgpack
 import pytest
 import pytest_asyncio
 
+from lattice_testkit.web import WEB
 from session.demo import setup_demo
 from session.server import ServerConfig, start_server
-from tests.web_support import COMPLETE_AT, PAGE_BUDGET_BYTES, WEB, measure_load
+from tests.web_support import COMPLETE_AT, PAGE_BUDGET_BYTES, measure_load
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
 

@@ -16,8 +16,8 @@ import pytest_asyncio
 from aiohttp import web
 from aiohttp.test_utils import TestClient, TestServer
 
+from lattice_testkit.web import WEB
 from session.web import CONTENT_SECURITY_POLICY, IMMUTABLE, add_web_routes
-from tests.web_support import WEB
 
 MAIN = "main-ABCDEFGH.js"
 

@@ -1,6 +1,6 @@
 """Screenshots of the demo scenes for docs/scenes.md, taken as a surgeon sees them.
 
-    .venv/bin/python -m scenes.screenshots [--scene NAME ...] [--out docs/scenes]
+    .venv/bin/python -m lattice_testkit.scene_screenshots [--scene NAME ...] [--out docs/scenes]
 
 For each scene: a server of its own (a temporary data dir), the scene built as ``lattice demo``
 builds it, the viewer's join link opened in headless Chromium (software WebGL, 1200 x 760),
@@ -21,19 +21,8 @@ import time
 from pathlib import Path
 
 import scenes
+from lattice_testkit.web import CHROMIUM, CHROMIUM_ARGS
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
 READY = (
     "(() => { const s = window.latticeApp && window.latticeApp.state();"
     " if (!s || s.status !== 'live' || s.building) return false;"
