@@ -1,5 +1,5 @@
-"""lattice_core's own ``lattice`` subcommands: ``info``, ``tessellate``, ``demo`` and
-``convert`` (the mesh converter's arguments live in :mod:`lattice_core.convert`).
+"""lattice_core's own ``lattice`` subcommands: ``info``, ``tessellate`` and ``convert`` (the
+mesh converter's arguments live in :mod:`lattice_core.convert`).
 
 They are registered in pyproject.toml's ``lattice.commands`` entry points and dispatched by
 :mod:`lattice_cli`; ``reconstruct``/``slices`` (:mod:`lattice_core.volume.cli`) and ``export``
@@ -136,22 +136,6 @@ def _run_tessellate(args: argparse.Namespace) -> int:
     tri = round_mesh(load(args.input)).tessellate(args.n)
     write_triangles(tri, args.output)
     print(f"wrote {args.output}: {len(tri.faces)} triangles, {len(tri.vertices)} vertices")
-    return 0
-
-
-# -- demo ---------------------------------------------------------------------------------------
-
-
-def add_demo(parser: argparse.ArgumentParser) -> None:
-    """round and render the built-in demo model"""
-    parser.add_argument("--out-dir", default="out/demo", type=Path, help="where to write files")
-    parser.set_defaults(func=_run_demo)
-
-
-def _run_demo(args: argparse.Namespace) -> int:
-    from lattice_core.demo import run
-
-    run(out_dir=args.out_dir)
     return 0
 
 

@@ -86,6 +86,8 @@ export class Viewer {
       this.render();
       this.onCamera?.();
     });
+    // Once the user turns the camera, models that load later no longer re-frame the view.
+    this.orbit.addEventListener("start", () => (this.framed = true));
     /** @type {import("three/addons/controls/TransformControls.js").TransformControls | null} */
     this.gizmo = null;
     /** @type {Promise<void> | null} */
@@ -460,7 +462,8 @@ export class Viewer {
     return this.gizmoLoaded;
   }
 
-  /** Frame the camera on everything shown, once, when the first model arrives. */
+  /** Frame the camera on every model shown, from the front (world -y, the face in LPS) and a
+   * little above; the page calls it as models arrive until the user moves the camera. */
   frameAll() {
     const box = new THREE.Box3();
     for (const view of this.nodes.values()) box.expandByObject(view.group);
@@ -474,6 +477,5 @@ export class Viewer {
     this.camera.far = distance * 100;
     this.camera.updateProjectionMatrix();
     this.orbit.update();
-    this.framed = true;
   }
 }
