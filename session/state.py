@@ -280,12 +280,16 @@ class ScenePart:
     empty: its value in a scene that never had it (absent from the encoding while equal).
     to_wire: value -> plain structure (maps with str keys, lists, scalars; floats as float).
     from_wire: plain structure -> value; raises KeyError, TypeError or ValueError when malformed.
+    drop_node: ``drop_node(value, node_id)`` -> the value without what it anchors on that node
+        (``node.remove`` calls it, so nothing dangles); the same object when nothing changes.
+        None for a part that refers to no node.
     """
 
     key: str
     empty: Any
     to_wire: Callable[[Any], Any]
     from_wire: Callable[[Any], Any]
+    drop_node: Callable[[Any, str], Any] | None = None
 
 
 PARTS: dict[str, ScenePart] = {}
@@ -316,6 +320,22 @@ def register_part(part: ScenePart) -> ScenePart:
 def unregister_part(key: str) -> None:
     """Remove a part (tests that register their own)."""
     PARTS.pop(key, None)
+
+
+def parts_without_node(scene: Scene, node_id: str) -> Mapping[str, Any]:
+    """The scene's parts after ``node.remove`` of ``node_id``: each part's ``drop_node`` applied,
+    a part left empty removed (``scene.parts`` itself when nothing changed)."""
+    changed = {}
+    for key, value in scene.parts.items():
+        drop = PARTS[key].drop_node
+        if drop is not None:
+            kept = drop(value, node_id)
+            if kept is not value:
+                changed[key] = kept
+    if not changed:
+        return scene.parts
+    parts = {**scene.parts, **changed}
+    return {k: v for k, v in parts.items() if v != PARTS[k].empty}
 
 
 # -- canonical encoding -----------------------------------------------------------------------

@@ -30,6 +30,7 @@ from session.state import (
     Node,
     Scene,
     node_with,
+    parts_without_node,
     replace,
     require_node,
     with_node,
@@ -123,7 +124,14 @@ def _remove(scene: Scene, op: Mapping) -> Scene:
     tracks = {k: t for k, t in scene.tracks.items() if t.node != node_id}
     annotations = {k: a for k, a in scene.annotations.items() if a.anchor[0] != node_id}
     incisions = {k: i for k, i in scene.incisions.items() if i.node != node_id}
-    return replace(scene, nodes=nodes, tracks=tracks, annotations=annotations, incisions=incisions)
+    return replace(
+        scene,
+        nodes=nodes,
+        tracks=tracks,
+        annotations=annotations,
+        incisions=incisions,
+        parts=parts_without_node(scene, node_id),
+    )
 
 
 # -- node properties ----------------------------------------------------------------------------

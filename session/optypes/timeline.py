@@ -39,7 +39,10 @@ MAX_TRACKS = 64
 # -- tracks -------------------------------------------------------------------------------------
 
 
-def _track_add_schema(op: Mapping, stamped: bool) -> dict:
+def read_keyframes(op: Mapping) -> dict:
+    """The ``times`` and ``poses`` of a track op, checked (1..MAX_KEYFRAMES keyframes, times
+    strictly increasing within the time bound, poses of 7 bounded floats with a unit
+    quaternion)."""
     times = read_list(field_of(op, "times"), "times", 1, MAX_KEYFRAMES)
     times_out = tuple(read_time(t, f"times[{i}]") for i, t in enumerate(times))
     for i in range(1, len(times_out)):
@@ -58,11 +61,14 @@ def _track_add_schema(op: Mapping, stamped: bool) -> dict:
                 "bad_value", f"poses[{i}] quaternion has norm {norm}; rigid poses need a unit one"
             )
         poses_out.append(p)
+    return {"times": times_out, "poses": tuple(poses_out)}
+
+
+def _track_add_schema(op: Mapping, stamped: bool) -> dict:
     return {
         "track": read_id(field_of(op, "track"), "track"),
         "node": read_id(field_of(op, "node"), "node"),
-        "times": times_out,
-        "poses": tuple(poses_out),
+        **read_keyframes(op),
     }
 
 
