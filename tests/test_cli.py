@@ -152,6 +152,7 @@ HELP = {
     "serve": "run the session server",
     "token": "print a join link for a session",
     "view": "show a live session in a pyvista window",
+    "track": "import recorded motion as a track, send it, plot its paths",
     "record": "export a session to a .lrec recording",
     "replay": "describe a .lrec recording or serve it live",
     "obfuscate": "replace a recording's texts, keep its structure",
