@@ -40,14 +40,14 @@ export function toast(message) {
 }
 
 /**
- * Enable or disable the controls a role may use (class "edit": content edits, "stage":
- * playback and staging).
- * @param {boolean} edit
- * @param {boolean} stage
+ * Enable the controls whose op (attribute data-op) `may` allows, disable the others.
+ * @param {(op: string, control: HTMLElement) => boolean} may
  */
-export function enableControls(edit, stage) {
-  for (const node of document.querySelectorAll(".edit")) /** @type {HTMLInputElement} */ (node).disabled = !edit;
-  for (const node of document.querySelectorAll(".stage")) /** @type {HTMLInputElement} */ (node).disabled = !stage;
+export function enableControls(may) {
+  for (const node of document.querySelectorAll("[data-op]")) {
+    const control = /** @type {HTMLInputElement} */ (node);
+    control.disabled = !may(/** @type {string} */ (control.dataset.op), control);
+  }
 }
 
 /**
@@ -57,4 +57,27 @@ export function enableControls(edit, stage) {
 export function clock(t) {
   const m = Math.floor(t / 60);
   return `${m}:${(t - 60 * m).toFixed(1).padStart(4, "0")}`;
+}
+
+/**
+ * Throttle: run at most every `ms` milliseconds, trailing call kept.
+ * @param {number} ms
+ * @param {() => void} fn
+ */
+export function throttle(ms, fn) {
+  let last = 0;
+  let timer = 0;
+  return () => {
+    const wait = last + ms - Date.now();
+    if (wait <= 0) {
+      last = Date.now();
+      fn();
+    } else if (!timer) {
+      timer = window.setTimeout(() => {
+        timer = 0;
+        last = Date.now();
+        fn();
+      }, wait);
+    }
+  };
 }
