@@ -4,8 +4,9 @@ The viewer is a :class:`clients.client.SessionClient` plus a renderer. Each node
 tessellated locally at ``--n`` with its lattice edits, placed by its world matrix (parents,
 transform, and the tracks' poses at the shared playback position in server time, using the
 clock offset measured by ping). Annotations are labels at their surface anchors, incisions are
-polylines through theirs. The volumes' shown slice planes are their images (clients.slices) on
-quads at their world position.
+polylines through theirs, and motion trails polylines along their paths over the timeline
+(session.trails). The volumes' shown slice planes are their images (clients.slices) on quads at
+their world position.
 
 ``--screenshot`` connects, renders one frame offscreen and writes the PNG. Without it, an
 interactive window follows the session until it is closed (the client runs on a background
@@ -28,8 +29,10 @@ import numpy as np
 from clients.client import SessionClient
 from clients.models import edited_mesh
 from clients.slices import ShownSlice, SliceFetcher
+from session.optypes.motion import PART as TRAILS
 from session.scene import Scene
 from session.timeline import node_matrix
+from session.trails import trail_path
 
 FRAME_INTERVAL = 1.0 / 30.0
 
@@ -117,7 +120,14 @@ class SceneView:
             actor.visibility = node.visible
             actor.prop.opacity = node.opacity
             actor.prop.color = node.color
-        key = (id(scene.annotations), id(scene.incisions), id(scene.nodes), len(meshes))
+        key = (
+            id(scene.annotations),
+            id(scene.incisions),
+            id(scene.nodes),
+            id(scene.tracks),
+            id(scene.part(TRAILS)),
+            len(meshes),
+        )
         if key != self._overlay_key:
             self._overlay_key = key
             self._draw_overlay(scene, bases, server_time)
@@ -174,6 +184,13 @@ class SceneView:
                 world = np.vstack([world, world[:1]])
             self._overlay.append(
                 self.plotter.add_mesh(pv.lines_from_points(world), color="red", line_width=4)
+            )
+        for trail_id, trail in sorted(scene.part(TRAILS).items()):
+            _, path = trail_path(scene, trail_id)
+            self._overlay.append(
+                self.plotter.add_mesh(
+                    pv.lines_from_points(path), color=trail.color, line_width=3, lighting=False
+                )
             )
 
 

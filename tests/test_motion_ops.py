@@ -378,3 +378,62 @@ async def test_a_long_track_and_trails_reach_everyone_durably(tmp_path):
         assert scene_hash(room.committed_scene) == scene_hash(live)
     finally:
         await again.stop()
+
+
+def test_server_still_reproduces_the_frozen_motion_records_and_paths():
+    """tests/golden/v1/parts/motion.json, which the browser's port is checked against."""
+    import json
+    from pathlib import Path
+
+    golden = json.loads(
+        (Path(__file__).parent / "golden" / "v1" / "parts" / "motion.json").read_text()
+    )
+    scene = EMPTY_SCENE
+    for k, step in enumerate(golden["steps"]):
+        record = msgpack.unpackb(bytes.fromhex(step["record"]), raw=False)
+        scene = apply(scene, record)
+        assert scene_hash(scene) == step["hash"], f"after record {k} ({record['type']})"
+    assert encode_scene(scene).hex() == golden["snapshot"]
+    assert sorted(golden["paths"]) == sorted(scene.part(PART))
+    for trail, want in golden["paths"].items():
+        times, points = trail_path(scene, trail)
+        assert times.tolist() == want["times"]
+        assert np.abs(points.ravel() - want["points"]).max() < 1e-12
+
+
+@pytest.mark.asyncio
+async def test_lattice_view_draws_the_trails(tmp_path):
+    import os
+
+    from PIL import Image
+
+    from lattice_core.codec import encode
+    from lattice_core.demo import demo_model
+
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    from clients.viewer import screenshot
+
+    running = await serve(tmp_path)
+    sha = await upload(running, encode(demo_model()))
+    host = SessionClient(running.url, mint(running, "host"))
+    try:
+        await host.connect()
+        await host.submit({"type": "node.add", "node": "n", "model": sha})
+        times, poses = hinge(21, 0.05)
+        await host.submit(
+            {"type": "track.add", "track": "t", "node": "n", "times": times, "poses": poses}
+        )
+        link = running.server.link(mint(running, "viewer"))
+        magenta = np.array([255, 0, 255])
+
+        async def magenta_pixels(name: str) -> int:
+            shot = np.asarray(Image.open(await screenshot(link, tmp_path / name, n=3)))
+            return int((np.abs(shot[..., :3].astype(int) - magenta).max(axis=2) < 40).sum())
+
+        assert await magenta_pixels("plain.png") == 0
+        await host.submit({"type": "trail.add", "trail": "tip", "node": "n",
+                           "point": [0, -40, 40], "color": [1, 0, 1]})  # fmt: skip
+        assert await magenta_pixels("trail.png") > 50
+    finally:
+        await host.close()
+        await running.stop()

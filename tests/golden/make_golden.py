@@ -13,7 +13,8 @@ Four kinds, each written only where it is missing (a kind's files go together):
 - ``v1/scene/scene.json``: stamped server records of every op type (msgpack, hex) with the
   scene hash after each one, and the final canonical scene bytes;
 - ``v1/parts/NAME.json``: the same for the op types of a scene part added later (``volumes``:
-  also the placement of slice images, ``slice_placement``, for a few volume geometries).
+  also the placement of slice images, ``slice_placement``, for a few volume geometries;
+  ``motion``: ``track.extend`` and the trails, with every trail's path, ``trail_path``).
 
 Layout of ``v1/surfaces/``::
 
@@ -469,18 +470,84 @@ def _placements() -> list[dict]:
     return out
 
 
-def write_part_golden(out: Path, name: str, bare_ops: list[dict], **extra) -> list[dict]:
-    """Stamped records of ``bare_ops`` with the scene hash after each, the final canonical scene
-    bytes and ``extra``, into ``out/NAME.json``. Server-derived fields written in a bare op are
-    taken as the server's stamp."""
-    import msgpack
+def _hinge(count: int, step: float, start: float = 0.0) -> tuple[list[float], list[list[float]]]:
+    """Keyframes of an opening about an x axis through (0, 30, 80) mm with a little roll."""
+    import math
 
-    from session import ops as ops_mod
-    from session.optype import OP_TYPES
-    from session.scene import EMPTY_SCENE, apply_validated, encode_scene, scene_hash
+    times, poses = [], []
+    for k in range(count):
+        t = start + step * k
+        a, r = 0.3 * math.sin(math.pi * t) ** 2, 0.05 * math.sin(2 * math.pi * t)
+        qx = (math.cos(r / 2) * math.sin(a / 2), math.cos(r / 2) * math.cos(a / 2))
+        w, x, y, z = (
+            qx[1],
+            qx[0],
+            -math.sin(r / 2) * math.sin(a / 2),
+            math.sin(r / 2) * math.cos(a / 2),
+        )
+        times.append(t)
+        poses.append([0.1 * k, 30 * (1 - math.cos(a)) + 80 * math.sin(a), -2.0 * a, w, x, y, z])
+    return times, poses
+
+
+def _motion_ops() -> list[dict]:
+    """Ops of the ``trails`` part and ``track.extend``: a jaw under a transformed head, a sparse
+    track extended, trails with and without name and colour, one removed, one taken along by
+    its node's removal."""
+    times, poses = _hinge(7, 0.15)
+    more_t, more_p = _hinge(4, 0.15, start=1.05)
+    sha = "ab" * 32
+    info = {"n_vertices": 8, "n_edges": 12, "n_patches": 24}
+    head = [0, 1, 0, 5, -1, 0, 0, -2, 0, 0, 1, 3.5, 0, 0, 0, 1]
+    return [
+        {"type": "participant.join", "participant": "p-host", "name": "Dr. Host", "role": "host"},
+        {"type": "node.add", "node": "head", "model": sha, "transform": head, "model_info": info},
+        {"type": "node.add", "node": "jaw", "model": sha, "parent": "head", "model_info": info},
+        {"type": "track.add", "track": "open", "node": "jaw", "times": times, "poses": poses},
+        {"type": "track.extend", "track": "open", "times": more_t, "poses": more_p},
+        {
+            "type": "trail.add",
+            "trail": "incisor",
+            "node": "jaw",
+            "point": [0, -48, 44.7],
+            "name": "Lower incisor",
+            "color": [1, 0.5, 0.25],
+        },
+        {"type": "trail.add", "trail": "condyle", "node": "jaw", "point": [55.1, 31.5, 84.1]},
+        {"type": "trail.add", "trail": "nasion", "node": "head", "point": [0, -90, 120]},
+        {"type": "playback.play", "loop": True, "at": 2001.5},
+        {"type": "node.add", "node": "tool", "model": sha, "model_info": info},
+        {"type": "trail.add", "trail": "tip", "node": "tool", "point": [1, 2, 3], "name": "tip"},
+        {"type": "trail.remove", "trail": "nasion"},
+        {"type": "node.remove", "node": "tool"},
+        {"type": "trail.add", "trail": "nasion2", "node": "head", "point": [0, -90, 121]},
+    ]
+
+
+def _trail_paths(bare_ops: list[dict]) -> dict:
+    """session/trails.py trail_path of every trail of the scene the ops build."""
+    from session.optypes.motion import PART
+    from session.scene import EMPTY_SCENE, apply_validated
+    from session.trails import trail_path
 
     scene = EMPTY_SCENE
-    steps = []
+    for record in _stamped(bare_ops):
+        scene = apply_validated(scene, record)
+    out = {}
+    for trail in sorted(scene.part(PART)):
+        times, points = trail_path(scene, trail)
+        out[trail] = {"times": times.tolist(), "points": points.ravel().tolist()}
+    return out
+
+
+def _stamped(bare_ops: list[dict]) -> list[dict]:
+    """The server's records of ``bare_ops``: validated, stamped (seq from 1, ts from 2000.125
+    in steps of 0.125 s). Server-derived fields written in a bare op are taken as the server's
+    stamp."""
+    from session import ops as ops_mod
+    from session.optype import OP_TYPES
+
+    records = []
     ts = 2000.0
     for seq, bare in enumerate(bare_ops, start=1):
         ts += 0.125
@@ -489,7 +556,20 @@ def write_part_golden(out: Path, name: str, bare_ops: list[dict], **extra) -> li
         record = {**ops_mod.validate(bare, stamped=False), **derived}
         by = ops_mod.SERVER_AUTHOR if record["type"].startswith("participant.") else "p-host"
         record.update(seq=seq, ts=ts, by=by, client="c1", cseq=seq)
-        record = ops_mod.validate(record, stamped=True)
+        records.append(ops_mod.validate(record, stamped=True))
+    return records
+
+
+def write_part_golden(out: Path, name: str, bare_ops: list[dict], **extra) -> list[dict]:
+    """Stamped records of ``bare_ops`` (:func:`_stamped`) with the scene hash after each, the
+    final canonical scene bytes and ``extra``, into ``out/NAME.json``."""
+    import msgpack
+
+    from session.scene import EMPTY_SCENE, apply_validated, encode_scene, scene_hash
+
+    scene = EMPTY_SCENE
+    steps = []
+    for record in _stamped(bare_ops):
         scene = apply_validated(scene, record)
         steps.append(
             {"record": msgpack.packb(record, use_bin_type=True).hex(), "hash": scene_hash(scene)}
@@ -582,6 +662,13 @@ def main() -> int:
             [OUT / "parts" / "volumes.json"],
             lambda: write_part_golden(
                 OUT / "parts", "volumes", _volume_ops(), placements=_placements()
+            ),
+        ),
+        (
+            "scene part trails",
+            [OUT / "parts" / "motion.json"],
+            lambda: write_part_golden(
+                OUT / "parts", "motion", _motion_ops(), paths=_trail_paths(_motion_ops())
             ),
         ),
     ]

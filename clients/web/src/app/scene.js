@@ -49,6 +49,8 @@ const MAX_LEAD = 60.0;
  * @property {Record<string, (scene: Scene, op: any) => void>} handlers  its op types
  * @property {(value: any) => any} toWire  value -> canonical structure (F64 for floats)
  * @property {(wire: any) => any} fromWire  decoded wire structure -> value
+ * @property {(scene: Scene, node: string) => void} [dropNode]  remove what the part anchors on
+ *   a node (node.remove calls it, as session/state.py parts_without_node does)
  */
 
 /** An op that does not fit the scene; nothing was changed. */
@@ -204,6 +206,7 @@ const HANDLERS = {
     for (const [k, t] of scene.tracks) if (t.node === op.node) scene.tracks.delete(k);
     for (const [k, a] of scene.annotations) if (a.anchor[0] === op.node) scene.annotations.delete(k);
     for (const [k, i] of scene.incisions) if (i.node === op.node) scene.incisions.delete(k);
+    for (const [key, part] of PARTS) if (part.dropNode && scene.parts.has(key)) part.dropNode(scene, op.node);
   },
   "node.transform"(scene, op) {
     nodeOf(scene, op.node).transform = [...op.transform];
@@ -641,8 +644,14 @@ export function trackPose(track, t) {
   if (t <= times[0] || times.length === 1) pose = poses[0];
   else if (t >= times[times.length - 1]) pose = poses[poses.length - 1];
   else {
+    // The last keyframe at or before t (bisect_right - 1, as session/timeline.py).
     let i = 0;
-    while (times[i + 1] <= t) i++;
+    let hi = times.length - 1;
+    while (hi - i > 1) {
+      const mid = (i + hi) >> 1;
+      if (times[mid] <= t) i = mid;
+      else hi = mid;
+    }
     const s = (t - times[i]) / (times[i + 1] - times[i]);
     const a = poses[i];
     const b = poses[i + 1];

@@ -2,4 +2,5 @@
 // side of session/optypes/): importing this module registers them all. A new part is a module
 // here and one import below.
 
+import "./motion.js";
 import "./volumes.js";
