@@ -4,9 +4,10 @@
 
 import { Vector3 } from "three";
 
+import { trailPath, trailsOf } from "./optypes/motion.js";
 import { AXES, volumesOf } from "./optypes/volumes.js";
-import { playbackPosition, sceneHash, trackDuration } from "./scene.js";
-import { matrixFromRows } from "./viewer.js";
+import { nodeMatrix, playbackPosition, sceneHash, trackDuration } from "./scene.js";
+import { matrixFromRows, rowsFromMatrix } from "./viewer.js";
 
 /**
  * @param {import("./conference.js").App} app
@@ -63,6 +64,43 @@ export function makeApi(app) {
         })) : [],
       };
     },
+    /**
+     * The shown scene's motion trails: each one's node, point (model frame), name, colour, and
+     * its path (timeline positions in s, world points in mm, as drawn).
+     */
+    trails() {
+      const scene = app.shown;
+      if (!scene) return [];
+      return [...trailsOf(scene)].map(([k, t]) => {
+        const path = trailPath(scene, k);
+        return { id: k, node: t.node, point: t.point, name: t.name, color: t.color, times: path.times, points: Array.from(path.points) };
+      });
+    },
+    /**
+     * A node's world matrix (row-major) at a server time (default now): parents, transform and
+     * tracks at the shared playback position then, as every page computes it.
+     * @param {string} node @param {number} [serverTime]
+     */
+    nodeMatrix: (node, serverTime) => {
+      const scene = /** @type {import("./scene.js").Scene} */ (app.shown);
+      return nodeMatrix(scene, node, serverTime ?? app.conn.serverTime());
+    },
+    /**
+     * What the last frame drew: its server time and a node's matrix as the view holds it.
+     * @param {string} node
+     */
+    frameMatrix(node) {
+      const view = app.viewer.nodes.get(node);
+      return view ? { time: app.frameTime, matrix: rowsFromMatrix(view.group.matrix) } : null;
+    },
+    /**
+     * @param {string} node @param {number[]} point model frame (mm) @param {string} [name]
+     * @param {number[]} [color] rgb in [0, 1]
+     */
+    addTrail: (node, point, name = "", color) =>
+      app.submit({ type: "trail.add", trail: id("t"), node, point, name, ...(color ? { color } : {}) }),
+    /** @param {string} trail */
+    removeTrail: (trail) => app.submit({ type: "trail.remove", trail }),
     sceneHash: () => (app.scene ? sceneHash(app.scene) : null),
     /** Compare with the server's hash now: true, false (resync requested) or null. */
     verifyHash: () => app.verify(),

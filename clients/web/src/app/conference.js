@@ -6,6 +6,7 @@
 //   overlays.js   pins, pointers and incision lines on the surfaces
 //   ephemeral.js  the ephemeral lane: pointers, drags, the presenter's camera, follow
 //   slices.js     the volumes' slice planes, textured quads at their world position
+//   trails.js     motion trails: each trail's path over the timeline, and where it is now
 //   replay.js     a replay session's recording, shown at the shared transport's position
 //   panels.js     the side panel's sections (panels/*.js)
 //   input.js      the canvas: clicks that pin or draw, the pointer others see
@@ -29,6 +30,7 @@ import { takePreparer } from "./preparer.js";
 import { nodeMatrix, playbackPosition, sceneHash, segmentAt, trackDuration } from "./scene.js";
 import { SlicePlanes } from "./slices.js";
 import { Surfaces } from "./surfaces.js";
+import { Trails } from "./trails.js";
 import { $, throttle, toast } from "./ui.js";
 import { Viewer, matrixFromRows, setOpacity } from "./viewer.js";
 
@@ -78,11 +80,15 @@ export class App {
     // No socket event reaches the page before this constructor returns.
     this.viewer = new Viewer($("view"));
     this.slices = new SlicePlanes(this);
+    this.trails = new Trails(this);
+    /** Server time (s) of the last frame's matrices. */
+    this.frameTime = 0;
     /** Overlays and panels are due at the next frame (set by requestRefresh). */
     this.stale = false;
     this.viewer.onFrame = () => {
       if (this.stale) {
         this.stale = false;
+        this.trails.update();
         this.overlays.update();
         this.panels.update();
       }
@@ -179,6 +185,7 @@ export class App {
   }
 
   refreshAll() {
+    this.trails.update();
     this.updateMatrices();
     this.overlays.update();
     this.panels.update();
@@ -195,6 +202,8 @@ export class App {
     // A replay's recorded tracks animate at the recorded server time (format section 13.3).
     const t = replay?.player ? replay.player.recording.t0 + replay.position : this.conn.serverTime();
     const override = this.eph.overrides();
+    this.frameTime = t;
+    this.trails.frame(scene, t, override);
     for (const [id, view] of this.viewer.nodes) {
       const node = scene.nodes.get(id);
       if (!node) continue;

@@ -1,7 +1,9 @@
-// The canvas: a click (not a drag) pins a note or adds a point to the incision being drawn,
-// depending on the Marks tool; the pointer's place on the surface goes to the others.
+// The canvas: a click (not a drag) pins a note, adds a point to the incision being drawn or
+// puts a motion trail on the point, depending on the tool; the pointer's place on the surface
+// goes to the others.
 
 import { pinText } from "./panels/marks.js";
+import { nextTrail } from "./panels/trails.js";
 import { throttle } from "./ui.js";
 
 /** @typedef {import("./conference.js").App} App */
@@ -42,6 +44,9 @@ function click(app, x, y) {
   if (!hit) return;
   if (app.state.tool === "annotate") {
     app.api.annotate(hit.node, hit.patch, hit.u, hit.v, pinText()).catch(() => {});
+  } else if (app.state.tool === "trail") {
+    const { name, color } = nextTrail(/** @type {import("./scene.js").Scene} */ (app.scene));
+    app.trails.pick(hit, name, color)?.catch(() => {});
   } else {
     if (app.draft.length && app.draft[0].node !== hit.node) app.draft = [];
     app.draft.push(hit);

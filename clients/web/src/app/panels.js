@@ -11,6 +11,7 @@ import { marksPanel } from "./panels/marks.js";
 import { modelsPanel } from "./panels/models.js";
 import { peoplePanel } from "./panels/people.js";
 import { playbackPanel } from "./panels/playback.js";
+import { trailsPanel } from "./panels/trails.js";
 import { volumesPanel } from "./panels/volumes.js";
 import { $, enableControls } from "./ui.js";
 
@@ -23,7 +24,7 @@ import { $, enableControls } from "./ui.js";
  */
 
 /** @type {PanelFactory[]} in the order of index.html */
-const PANELS = [modelsPanel, volumesPanel, playbackPanel, marksPanel, peoplePanel, chatPanel];
+const PANELS = [modelsPanel, volumesPanel, playbackPanel, marksPanel, trailsPanel, peoplePanel, chatPanel];
 
 export class Panels {
   /** @param {App} app */
