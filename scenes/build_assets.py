@@ -21,8 +21,12 @@ this script writes, and in scenes/assets/NOTICE.md):
 - ``maxilla.lat`` and ``upper_teeth.lat``: the ArtiSynth maxilla split by component: its 14
   closed components are the upper teeth, the open rest is bone. Same frame as the mandible.
 - ``jaw_hingeopenchew.json``: the jaw's hinge-open-chew motion (``jaw_pose_hingeopenchew.raw``)
-  as track keyframes, every 10th pose (0.01 s apart), times from 0; each rotation is
-  re-orthonormalised (the file prints two decimals) and the largest correction is recorded.
+  as the ``track.add`` op ``lattice track import --resample 0.01`` writes (lattice_core.motion):
+  keyframes 0.01 s apart from 0, each rotation re-orthonormalised (the file prints two decimals),
+  the largest correction recorded.
+- ``jaw_landmarks.json``: the mandible's lower incisal point (the midline vertex whose path
+  best fits ``incisor_disp_hingeopenchew.raw``, with the fit's residual) and the tops of its
+  condyles, whose trails the scene draws.
 
 Lattice conversion is deterministic for a given input and seed, so ``--check`` expects equal
 bytes everywhere; the conversions take minutes on two cores.
@@ -53,8 +57,12 @@ HEADSQ = "volumes/headsq/quarter.nhdr"
 MANDIBLE = "meshes/mandible_artisynth_jaw_smooth.obj"
 MAXILLA = "meshes/maxilla_artisynth.obj"
 JAW_POSES = "motion/jaw_pose_hingeopenchew.raw"
+INCISOR_PATH = "motion/incisor_disp_hingeopenchew.raw"
 SKIN_LEVEL, BONE_LEVEL = 500.0, 1150.0
-TRACK_EVERY = 10  # poses of the 1 ms file per keyframe
+TRACK_ID = "hinge_open_chew"
+TRACK_STEP = 0.01  # s between keyframes: a tenth of the 1 ms file, 81 keyframes in 6 KB
+MIDLINE = 3.0  # mm: the incisal point is sought this close to the mandible's plane x = 0
+CONDYLE_BEHIND = 20.0  # mm: the condylar heads are the highest points behind y = 20
 TOLERANCE = 1e-3  # relative RMS of a conversion (the converter's default) ...
 #: ... but these: the CT skin's thin air passages need a closer fit to stay within a voxel of
 #: the scan's boundary (tests/test_volume_alignment.py), and the lower teeth, one surface with
@@ -182,50 +190,72 @@ def build_upper_teeth(shared: Path, out: Path) -> dict:
     }
 
 
-def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
-    """The rotation closest to a 3x3 matrix in the Frobenius norm (polar decomposition)."""
-    u, _, vt = np.linalg.svd(matrix)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
-def quaternion(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix, w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(rotation).as_quat()
-    q = np.array([w, x, y, z])
-    return q if w >= 0 else -q
-
-
 def build_track(shared: Path, out: Path) -> dict:
-    rows = np.loadtxt(shared / JAW_POSES)
-    rows = rows[::TRACK_EVERY]
-    times, poses, worst = [], [], 0.0
-    for row in rows:
-        matrix = row[1:].reshape(4, 4)
-        rotation = nearest_rotation(matrix[:3, :3])
-        worst = max(worst, float(np.abs(rotation - matrix[:3, :3]).max()))
-        q = quaternion(rotation)
-        times.append(round(float(row[0] - rows[0, 0]), 6))
-        poses.append([round(float(v), 6) for v in (*matrix[:3, 3], *q)])
-    # Six decimals keep the quaternions unit within 1e-6 (track.add's tolerance); renormalise.
-    for pose in poses:
-        norm = float(np.linalg.norm(pose[3:]))
-        pose[3:] = [round(v / norm, 9) for v in pose[3:]]
-    track = {
-        "source": JAW_POSES,
-        "step_s": round(float(rows[1, 0] - rows[0, 0]), 6),
-        "keyframes": len(times),
-        "max_orthonormal_correction": round(worst, 6),
-        "times": times,
-        "poses": poses,
-    }
-    (out / "jaw_hingeopenchew.json").write_text(json.dumps(track, indent=None) + "\n")
+    """The track as ``lattice track import --resample TRACK_STEP`` writes it: a ``track.add``
+    op of the mandible."""
+    from lattice_core.motion import import_track, read_pose_file, track_op
+
+    track = import_track(read_pose_file(shared / JAW_POSES), resample=TRACK_STEP)
+    op = track_op(track, TRACK_ID, "mandible")
+    (out / "jaw_hingeopenchew.json").write_text(json.dumps(op, separators=(",", ":")) + "\n")
+    r = track.report
     return {
         "made_from": _sources_sha256(shared, [JAW_POSES]),
-        "how": f"every {TRACK_EVERY}th pose, rotations re-orthonormalised "
-        f"(largest correction {worst:.4f})",
+        "how": f"lattice track import --resample {TRACK_STEP:g}: {r['keyframes']} keyframes "
+        f"from the {r['rows']} poses (1 ms apart), times from 0; rotations re-orthonormalised "
+        f"(|R Rt - I| up to {r['max_orthonormality_error']:.4f}, entries moved by "
+        f"{r['max_orthonormal_correction']:.4f} at worst)",
+        "keyframes": r["keyframes"],
+        "max_orthonormal_correction": r["max_orthonormal_correction"],
+        "license": "ArtiSynth_Models_LICENSE.txt",
+    }
+
+
+def jaw_landmarks(shared: Path) -> dict:
+    """The points of the mandible whose paths the jaw scene draws, in its rest frame (mm).
+
+    The lower incisal point: the vertex of the mandible within MIDLINE mm of the midline whose
+    path under the recorded poses (every 1 ms pose, re-orthonormalised) best matches the
+    recorded incisal displacements (``incisor_disp_hingeopenchew.raw``, over the times both
+    files cover); the condyles: the top of each condylar head (the highest vertex behind
+    CONDYLE_BEHIND mm on each side).
+    """
+    from lattice_core.motion import fit_rest_point, read_displacements, read_pose_file
+
+    vertices = np.asarray(_load_obj(shared / MANDIBLE).vertices)
+    series = read_pose_file(shared / JAW_POSES)
+    times, displacements = read_displacements(shared / INCISOR_PATH)
+    count = min(len(times), len(series.times))
+    if not np.allclose(times[:count], series.times[:count]):
+        raise ValueError(f"{INCISOR_PATH} and {JAW_POSES} are not sampled at the same times")
+    midline = vertices[np.abs(vertices[:, 0]) <= MIDLINE]
+    fit = fit_rest_point(series.matrices[:count], displacements[:count], midline)
+    behind = vertices[vertices[:, 1] >= CONDYLE_BEHIND]
+    condyles = {}
+    for side, mask in (("+x", behind[:, 0] > 0), ("-x", behind[:, 0] < 0)):
+        top = behind[mask][np.argmax(behind[mask][:, 2])]
+        condyles[side] = [float(v) for v in top]
+    return {
+        "incisor": {
+            "point": [float(v) for v in fit.point],
+            "fit_rms_mm": round(fit.rms, 4),
+            "fit_max_mm": round(fit.max, 4),
+            "samples": fit.samples,
+        },
+        "condyles": condyles,
+    }
+
+
+def build_landmarks(shared: Path, out: Path) -> dict:
+    landmarks = jaw_landmarks(shared)
+    (out / "jaw_landmarks.json").write_text(json.dumps(landmarks, indent=1) + "\n")
+    fit = landmarks["incisor"]
+    return {
+        "made_from": _sources_sha256(shared, [MANDIBLE, JAW_POSES, INCISOR_PATH]),
+        "how": f"incisal point: the mandible vertex within {MIDLINE:g} mm of the midline whose "
+        f"path best fits the recorded incisal path ({fit['samples']} poses: rms "
+        f"{fit['fit_rms_mm']} mm, max {fit['fit_max_mm']} mm); condyles: the top of each "
+        "condylar head",
         "license": "ArtiSynth_Models_LICENSE.txt",
     }
 
@@ -242,6 +272,7 @@ BUILDERS: dict[str, Callable[[Path, Path], dict]] = {
     "maxilla.lat": build_maxilla,
     "upper_teeth.lat": build_upper_teeth,
     "jaw_hingeopenchew.json": build_track,
+    "jaw_landmarks.json": build_landmarks,
 }
 
 

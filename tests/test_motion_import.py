@@ -368,3 +368,22 @@ def test_limits_refuse_before_reading_or_allocating(tmp_path):
     code, err, peak = _peak_of_import(lines)
     assert code == 2 and "more than 500000 lines" in err
     assert peak < baseline + 60 * MB  # the 40 MB read, nothing per line
+
+
+def test_nearest_rotation_and_quaternions_agree_with_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from lattice_core.motion import nearest_rotation, rotation_matrices
+
+    rng = np.random.default_rng(3)
+    exact = Rotation.random(200, random_state=rng).as_matrix()
+    half_turns = np.array([np.diag([1, -1, -1]), np.diag([-1, 1, -1]), np.diag([-1, -1, 1])])
+    exact = np.concatenate([exact, half_turns, np.eye(3)[None]])
+    fixed = nearest_rotation(exact + rng.normal(0, 0.004, exact.shape))
+    assert np.allclose(fixed @ np.swapaxes(fixed, 1, 2), np.eye(3))
+    assert np.allclose(np.linalg.det(fixed), 1.0) and np.abs(fixed - exact).max() < 0.02
+    q = quaternions(fixed)
+    xyzw = Rotation.from_matrix(fixed).as_quat()
+    assert (q[:, 0] >= 0).all()
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", q, xyzw[:, [3, 0, 1, 2]])), 1.0)
+    assert np.abs(rotation_matrices(q) - fixed).max() < 1e-14

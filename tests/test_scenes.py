@@ -17,7 +17,7 @@ import pytest
 import scenes
 from lattice_core.codec import decode
 from lattice_core.volume import read_volume
-from scenes.build_assets import ASSETS, BUILDERS, LICENSES, nearest_rotation, quaternion
+from scenes.build_assets import ASSETS, BUILDERS, LICENSES
 from scenes.stage import build_scene
 from session.optypes.volumes import volumes
 from tests.server_support import serve
@@ -55,30 +55,16 @@ def test_the_volume_asset_keeps_the_scans_samples_with_the_crown_up():
     assert int(volume.data.max()) == 3926
 
 
-def test_the_track_asset_is_a_valid_track_of_rigid_poses():
+def test_the_track_asset_is_the_track_add_op_of_lattice_track_import():
     from session.ops import validate
 
-    track = json.loads((ASSETS / "jaw_hingeopenchew.json").read_text())
-    op = {"type": "track.add", "track": "t", "node": "mandible"}
-    validate({**op, "times": track["times"], "poses": track["poses"]}, stamped=False)
-    assert track["keyframes"] == len(track["times"]) == 81
+    op = json.loads((ASSETS / "jaw_hingeopenchew.json").read_text())
+    manifest = json.loads((ASSETS / "MANIFEST.json").read_text())["jaw_hingeopenchew.json"]
+    track = validate(op, stamped=False)
+    assert track["node"] == "mandible" and track["track"] == "hinge_open_chew"
+    assert len(track["times"]) == manifest["keyframes"] == 81
     assert track["times"][0] == 0.0 and abs(track["times"][-1] - 0.8) < 1e-9
-    assert 0 < track["max_orthonormal_correction"] < 0.02
-
-
-def test_nearest_rotation_and_quaternion_invert_each_other():
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(3)
-    for _ in range(20):
-        exact = Rotation.random(random_state=rng).as_matrix()
-        noisy = exact + rng.normal(0, 0.004, (3, 3))
-        fixed = nearest_rotation(noisy)
-        assert np.allclose(fixed @ fixed.T, np.eye(3)) and np.linalg.det(fixed) > 0
-        assert np.abs(fixed - exact).max() < 0.02
-        q = quaternion(fixed)
-        x, y, z, w = Rotation.from_matrix(fixed).as_quat()
-        assert q[0] >= 0 and np.allclose(abs(q @ [w, x, y, z]), 1.0)
+    assert 0 < manifest["max_orthonormal_correction"] < 0.011
 
 
 # -- the scenes on a server ---------------------------------------------------------------------
@@ -184,11 +170,12 @@ async def test_lattice_demo_serves_the_scenes_and_prints_their_links(tmp_path):
 def test_the_volume_and_track_assets_rebuild_to_the_same_bytes(shared_data):
     result = subprocess.run(
         [sys.executable, "-m", "scenes.build_assets", "--check", "--shared", str(shared_data),
-         "--only", "headsq.nrrd", "--only", "jaw_hingeopenchew.json"],
+         "--only", "headsq.nrrd", "--only", "jaw_hingeopenchew.json",
+         "--only", "jaw_landmarks.json"],
         capture_output=True, text=True, timeout=300, cwd=REPO, check=False,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
-    assert result.stdout.count("same bytes") == 2
+    assert result.stdout.count("same bytes") == 3
 
 
 @pytest.mark.realdata
