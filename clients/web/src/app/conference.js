@@ -217,8 +217,11 @@ export class App {
     const now = this.conn.serverTime();
     const transport = live.playback;
     const playing = segmentAt(transport, now)[0] || transport.current[0];
-    // A replay moves while its transport plays, or until a scheduled change takes effect.
-    this.viewer.animate = replay ? playing || now < transport.current[3] : playing && scene.tracks.size > 0;
+    // Frames while the timeline moves, and until a scheduled change takes effect: a seek or a
+    // pause stamped a little ahead of this page's clock would otherwise leave the last pose
+    // before it on screen.
+    const moving = replay ? playing : playing && scene.tracks.size > 0;
+    this.viewer.animate = moving || now < transport.current[3];
     this.panels.frame();
   }
 
