@@ -5,8 +5,8 @@ a module here with an ``OP_TYPES`` tuple (and ``EPHEMERAL_KINDS`` if it has any)
 """
 
 from session.optype import register
-from session.optypes import marks, nodes, people, presence, timeline
+from session.optypes import lesson, marks, nodes, people, presence, timeline
 
-for _group in (nodes, timeline, marks, people):
+for _group in (nodes, timeline, marks, people, lesson):
     register(*_group.OP_TYPES)
 register(*presence.EPHEMERAL_KINDS)
