@@ -92,7 +92,7 @@ def test_tessellate_writes_a_closed_triangle_mesh(jaw_obj, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_demo_writes_ply_and_png(tmp_path, capsys):
-    assert main(["demo", "--out-dir", str(tmp_path)]) == 0
+    assert main(["demo", "--offline", "--out-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     ply, png = tmp_path / "jaw.ply", tmp_path / "jaw.png"
     assert str(ply) in out and str(png) in out
@@ -144,12 +144,13 @@ def test_tessellate_rejects_bad_level(jaw_obj, capsys, n):
 HELP = {
     "info": "print statistics of a mesh file",
     "tessellate": "round a mesh and write its triangles",
-    "demo": "round and render the built-in demo model",
+    "demo": "serve the demo scenes, one session each",
     "reconstruct": "CT/MR volume -> Lattice mesh",
     "slices": "volume slice -> PNG with its placement",
+    "volume": "attach a CT/MR volume to a session",
     "convert": "convert a dense triangle mesh to a .lat file",
     "export": "write X3D/VRML or a tessellated surface",
-    "serve": "run the session server",
+    "serve": "run the session server (--demo: with the demo scenes)",
     "token": "print a join link for a session",
     "view": "show a live session in a pyvista window",
     "record": "export a session to a .lrec recording",

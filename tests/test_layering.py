@@ -1,15 +1,16 @@
-"""The import graph of lattice_core, session, clients and replay: no cycles, no wrong-way imports.
+"""The import graph of the packages (lattice_core ... scenes): no cycles, no wrong-way imports.
 
 The graph is built from the source with :mod:`ast`, so it sees every ``import`` statement,
 whether at module level, inside a function or under ``if TYPE_CHECKING`` (a dependency is a
 dependency, even when it is only paid on first use). ``from a.b import c`` is an edge to the
 module ``a.b.c`` when that is a module, else to ``a.b``. The floors, lowest first:
 
-    lattice_core  <  session  <  clients  <  replay  <  lattice_cli, lattice_testkit
+    lattice_core  <  session  <  clients  <  replay  <  scenes  <  lattice_cli, lattice_testkit
 
 A module may import its own floor and the floors below it (replay adapts a player to the
-client's mirror; lattice_cli, the composition root, dispatches to every package; the test kit
-builds fixtures from every package, and nothing of the product imports it). The drawing
+client's mirror; the demo scenes build sessions on a server; lattice_cli, the composition root,
+dispatches to every package; the test kit builds fixtures from every package, and nothing of
+the product imports it). The drawing
 (DOT, and a PNG) goes to ``out/import-graph/``.
 """
 
@@ -22,15 +23,24 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("lattice_core", "session", "clients", "replay", "lattice_cli", "lattice_testkit")
+PACKAGES = (
+    "lattice_core",
+    "session",
+    "clients",
+    "replay",
+    "scenes",
+    "lattice_cli",
+    "lattice_testkit",
+)
 #: What each package may import, besides itself.
 ALLOWED: dict[str, frozenset[str]] = {
     "lattice_core": frozenset(),
     "session": frozenset({"lattice_core"}),
     "clients": frozenset({"lattice_core", "session"}),
     "replay": frozenset({"lattice_core", "session", "clients"}),
-    "lattice_cli": frozenset({"lattice_core", "session", "clients", "replay"}),
-    "lattice_testkit": frozenset({"lattice_core", "session", "clients", "replay"}),
+    "scenes": frozenset({"lattice_core", "session", "clients", "replay"}),
+    "lattice_cli": frozenset({"lattice_core", "session", "clients", "replay", "scenes"}),
+    "lattice_testkit": frozenset({"lattice_core", "session", "clients", "replay", "scenes"}),
 }
 OUT = ROOT / "out" / "import-graph"
 
@@ -158,6 +168,7 @@ COLOURS = {
     "session": "#a1d99b",
     "replay": "#fdae6b",
     "clients": "#bcbddc",
+    "scenes": "#fcbba1",
     "lattice_cli": "#d9d9d9",
     "lattice_testkit": "#fdd0a2",
 }

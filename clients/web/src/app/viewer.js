@@ -2,14 +2,14 @@
 // with pins, incision lines, others' pointers, an orbit camera and the presenter's gizmo.
 //
 // Renders on demand (and every frame only while playback runs). Every level-of-detail swap and
-// every removal disposes the geometry it replaces, so renderer.info.memory stays flat.
+// every removal disposes the geometry it replaces, so renderer.info.memory stays flat. The
+// gizmo's code is loaded apart (loadGizmo), after the first frame: no first frame needs it.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
-import { TransformControls } from "three/addons/controls/TransformControls.js";
 
 /**
- * @typedef {import("../lattice/tessellate.js").LatticeSurface} LatticeSurface
+ * @typedef {import("../lattice/surface.js").LatticeSurface} LatticeSurface
  * @typedef {{patch: number, u: number, v: number}} SurfacePoint
  * @typedef {object} NodeView
  * @property {string} id
@@ -45,6 +45,20 @@ export function rowsFromMatrix(m) {
   return [e[0], e[4], e[8], e[12], e[1], e[5], e[9], e[13], e[2], e[6], e[10], e[14], 0, 0, 0, 1];
 }
 
+/** A node surface's material (one per node; they share their shader program). */
+const nodeMaterial = () => new THREE.MeshStandardMaterial({ roughness: 0.55, side: THREE.DoubleSide });
+
+/**
+ * A node's opacity, and the blending it needs.
+ * @param {THREE.Material} material
+ * @param {number} opacity
+ */
+export function setOpacity(material, opacity) {
+  material.opacity = opacity;
+  material.transparent = opacity < 1;
+  material.depthWrite = opacity >= 1;
+}
+
 /** The largest tessellation number the automatic level of detail picks. */
 const MAX_AUTO_N = 16;
 /** Triangles the automatic level of detail allows on a GPU, and under software rendering. */
@@ -72,15 +86,19 @@ export class Viewer {
       this.render();
       this.onCamera?.();
     });
-    this.gizmo = new TransformControls(this.camera, canvas);
-    this.gizmo.addEventListener("dragging-changed", (e) => {
-      this.orbit.enabled = !e.value;
-      if (!e.value) this.onDragEnd?.();
-    });
-    this.gizmo.addEventListener("objectChange", () => this.onDrag?.());
-    this.gizmo.addEventListener("change", () => this.render());
+    // Once the user turns the camera, models that load later no longer re-frame the view.
+    this.orbit.addEventListener("start", () => (this.framed = true));
+    /** @type {import("three/addons/controls/TransformControls.js").TransformControls | null} */
+    this.gizmo = null;
+    /** @type {Promise<void> | null} */
+    this.gizmoLoaded = null;
+    /** @type {string | null} node the gizmo is on (or goes on once loaded) */
+    this.selected = null;
+    /** @type {"translate" | "rotate"} */
+    this.mode = "translate";
+    /** What the gizmo moves: a stand-in for the selected node's world matrix. */
     this.proxy = new THREE.Object3D();
-    this.scene.add(this.proxy, this.gizmo.getHelper());
+    this.scene.add(this.proxy);
     /** @type {Map<string, NodeView>} */
     this.nodes = new Map();
     this.n = 4;
@@ -94,6 +112,8 @@ export class Viewer {
     this.onDrag = undefined;
     /** @type {(() => void) | undefined} */
     this.onDragEnd = undefined;
+    /** @type {(() => void) | undefined} after each frame is drawn */
+    this.onRendered = undefined;
     this.framed = false;
     this.frames = 0;
     const gl = this.renderer.getContext();
@@ -105,8 +125,31 @@ export class Viewer {
     this.pinGeometry = new THREE.SphereGeometry(1, 12, 8);
     /** @type {Map<string, THREE.Material>} */
     this.overlayMaterials = new Map();
+    /** @type {THREE.Material[]} materials of warmUp, kept so that its programs stay cached */
+    this.warmed = [];
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
+    this.warmUp();
+  }
+
+  /**
+   * Compile now the shader programs a first frame draws (surfaces opaque and faded, pins,
+   * lines), so that the GPU compiles them while the page waits for its models, not when the
+   * first frame is drawn (hundreds of ms under software rendering).
+   */
+  warmUp() {
+    const empty = new THREE.BufferGeometry();
+    const group = new THREE.Group();
+    for (const opacity of [1, 0.5]) {
+      const material = nodeMaterial();
+      setOpacity(material, opacity);
+      this.warmed.push(material);
+      group.add(new THREE.Mesh(empty, material));
+    }
+    group.add(new THREE.Mesh(this.pinGeometry, this.overlayMaterial("pin", 0xffffff)));
+    group.add(new THREE.Line(empty, this.overlayMaterial("line", 0xff3b30)));
+    this.renderer.compile(group, this.camera, this.scene);
+    empty.dispose();
   }
 
   resize() {
@@ -127,6 +170,7 @@ export class Viewer {
       this.onFrame?.();
       this.renderer.render(this.scene, this.camera);
       this.frames += 1;
+      this.onRendered?.();
       if (this.animate) this.render();
     });
   }
@@ -135,21 +179,22 @@ export class Viewer {
    * Show a node's surface (replacing any previous one of that id).
    * @param {string} id
    * @param {LatticeSurface} surface
+   * @param {import("./prepare.js").FirstTessellation | null} [first] render arrays of the
+   *   surface already evaluated (the model worker's), used if they are at the current n
    */
-  addNode(id, surface) {
+  addNode(id, surface, first = null) {
     const shown = this.nodes.get(id);
     if (shown) {
       // Same group and material, new geometry: disposing the material would release its
       // shader program, and compiling it again is slow (seconds under software GL).
       shown.surface = surface;
       shown.diagonal = surface.scale;
-      this.tessellate(shown);
+      this.tessellate(shown, first);
       return shown;
     }
     const group = new THREE.Group();
     group.matrixAutoUpdate = false;
-    const material = new THREE.MeshStandardMaterial({ roughness: 0.55, side: THREE.DoubleSide });
-    const mesh = new THREE.Mesh(new THREE.BufferGeometry(), material);
+    const mesh = new THREE.Mesh(new THREE.BufferGeometry(), nodeMaterial());
     mesh.userData.node = id;
     const overlays = new THREE.Group();
     group.add(mesh, overlays);
@@ -158,7 +203,7 @@ export class Viewer {
     /** @type {NodeView} */
     const view = { id, group, mesh, surface, diagonal: s, overlays };
     this.nodes.set(id, view);
-    this.tessellate(view);
+    this.tessellate(view, first);
     return view;
   }
 
@@ -166,7 +211,7 @@ export class Viewer {
   removeNode(id) {
     const view = this.nodes.get(id);
     if (!view) return;
-    if (this.gizmo.object && this.selected === id) this.select(null);
+    if (this.gizmo?.object && this.selected === id) this.select(null);
     view.mesh.geometry.dispose();
     /** @type {THREE.Material} */ (view.mesh.material).dispose();
     this.clearOverlays(view);
@@ -203,13 +248,15 @@ export class Viewer {
   /**
    * Tessellate one node at the current n into a fresh geometry; the old one is disposed.
    * @param {NodeView} view
+   * @param {import("./prepare.js").FirstTessellation | null} [first] its arrays, if evaluated
    */
-  tessellate(view) {
+  tessellate(view, first = null) {
     const plan = view.surface.plan(this.n);
     const geometry = new THREE.BufferGeometry();
-    const positions = new Float32Array(3 * plan.nSplit);
-    const normals = new Float32Array(3 * plan.nSplit);
-    view.surface.evaluateInto(this.n, positions, normals);
+    const ready = first !== null && first.n === this.n && first.positions.length === 3 * plan.nSplit;
+    const positions = ready ? first.positions : new Float32Array(3 * plan.nSplit);
+    const normals = ready ? first.normals : new Float32Array(3 * plan.nSplit);
+    if (!ready) view.surface.evaluateInto(this.n, positions, normals);
     geometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
     geometry.setAttribute("normal", new THREE.BufferAttribute(normals, 3));
     geometry.setIndex(new THREE.BufferAttribute(plan.splitFaces, 1));
@@ -380,19 +427,43 @@ export class Viewer {
    */
   select(id, mode = "translate") {
     this.selected = id;
+    this.mode = mode;
     const view = id === null ? undefined : this.nodes.get(id);
     if (!view) {
-      this.gizmo.detach();
+      this.gizmo?.detach();
       this.render();
       return;
     }
     view.group.matrixWorld.decompose(this.proxy.position, this.proxy.quaternion, this.proxy.scale);
+    if (!this.gizmo) {
+      this.loadGizmo(); // attaches it to the selection once loaded
+      return;
+    }
     this.gizmo.setMode(mode);
     this.gizmo.attach(this.proxy);
     this.render();
   }
 
-  /** Frame the camera on everything shown, once, when the first model arrives. */
+  /** Load the gizmo (once); it then goes on the selected node, if there is one. */
+  loadGizmo() {
+    this.gizmoLoaded ??= import("three/addons/controls/TransformControls.js").then(({ TransformControls }) => {
+      const gizmo = new TransformControls(this.camera, this.canvas);
+      gizmo.addEventListener("dragging-changed", (e) => {
+        this.orbit.enabled = !e.value;
+        if (!e.value) this.onDragEnd?.();
+      });
+      gizmo.addEventListener("objectChange", () => this.onDrag?.());
+      gizmo.addEventListener("change", () => this.render());
+      this.scene.add(gizmo.getHelper());
+      this.gizmo = gizmo;
+      if (this.selected !== null) this.select(this.selected, this.mode);
+    });
+    this.gizmoLoaded.catch(() => (this.gizmoLoaded = null)); // tried again on the next select
+    return this.gizmoLoaded;
+  }
+
+  /** Frame the camera on every model shown, from the front (world -y, the face in LPS) and a
+   * little above; the page calls it as models arrive until the user moves the camera. */
   frameAll() {
     const box = new THREE.Box3();
     for (const view of this.nodes.values()) box.expandByObject(view.group);
@@ -406,6 +477,5 @@ export class Viewer {
     this.camera.far = distance * 100;
     this.camera.updateProjectionMatrix();
     this.orbit.update();
-    this.framed = true;
   }
 }
