@@ -1,6 +1,9 @@
 // Marks on the shown surfaces, placed on the current tessellation: annotation pins, others'
 // pointers, the incision being drawn and the incision lines (sampled between their anchors and
-// projected onto the surface, so a line follows it).
+// projected onto the surface, so a line follows it). While a lesson step is current, only the
+// marks it names are shown.
+
+import { marksShown } from "./optypes/lesson.js";
 
 /**
  * @typedef {import("./conference.js").App} App
@@ -34,10 +37,11 @@ export class Overlays {
     const scene = app.shown;
     if (!scene || !app.scene) return;
     const colors = [...app.scene.participants.keys()].sort();
+    const shows = marksShown(scene); // a lesson step shows its own marks only
     for (const [id, view] of app.viewer.nodes) {
       const pins = [];
-      for (const ann of scene.annotations.values()) {
-        if (ann.anchor[0] === id) pins.push({ at: anchorPoint(ann.anchor), color: PIN });
+      for (const [key, ann] of scene.annotations) {
+        if (ann.anchor[0] === id && shows("annotations", key)) pins.push({ at: anchorPoint(ann.anchor), color: PIN });
       }
       for (const [by, anchor] of app.eph.pointers) {
         if (anchor[0] !== id) continue;
@@ -47,7 +51,7 @@ export class Overlays {
       for (const p of app.draft) if (p.node === id) pins.push({ at: p, color: DRAFT, scale: 0.006 });
       const lines = [];
       for (const [key, inc] of scene.incisions) {
-        if (inc.node === id) lines.push({ points: this.incisionPath(key, view.surface, inc.points), closed: inc.closed });
+        if (inc.node === id && shows("incisions", key)) lines.push({ points: this.incisionPath(key, view.surface, inc.points), closed: inc.closed });
       }
       app.viewer.setOverlays(view, pins, lines);
     }

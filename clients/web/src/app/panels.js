@@ -7,6 +7,7 @@
 // (class "edit") never in a replay session.
 
 import { chatPanel } from "./panels/chat.js";
+import { lessonPanel } from "./panels/lesson.js";
 import { marksPanel } from "./panels/marks.js";
 import { modelsPanel } from "./panels/models.js";
 import { peoplePanel } from "./panels/people.js";
@@ -23,7 +24,7 @@ import { $, enableControls } from "./ui.js";
  */
 
 /** @type {PanelFactory[]} in the order of index.html */
-const PANELS = [modelsPanel, volumesPanel, playbackPanel, marksPanel, peoplePanel, chatPanel];
+const PANELS = [modelsPanel, lessonPanel, volumesPanel, playbackPanel, marksPanel, peoplePanel, chatPanel];
 
 export class Panels {
   /** @param {App} app */

@@ -3,3 +3,4 @@
 // here and one import below.
 
 import "./volumes.js";
+import "./lesson.js";
