@@ -219,13 +219,8 @@ def content(model: cm.TeachingModel) -> dict:
             "text": "The incisions free two flaps: the rotation flap (the philtrum, turning "
             "about the rotation point) and the advancement flap (the lateral lip element). "
             "The face is faded to show their edges.",
-            "camera": _camera((60.0, -140.0, 30.0), (5.0, 0.0, -5.0), 26.0),
-            "nodes": [
-                ["face_cleft", 0.45],
-                ["rotation_flap", 1.0],
-                ["advancement_flap", 1.0],
-                ["wound_bed", 1.0],
-            ],
+            "camera": _camera((45.0, -170.0, 15.0), (5.0, 0.0, -5.0), 24.0),
+            "nodes": [["face_cleft", 0.45], ["rotation_flap", 1.0], ["advancement_flap", 1.0]],
             "incisions": [k for k in incisions if not k.startswith("scar")],
             "segment": [0.0, 0.0],
         },
