@@ -447,6 +447,58 @@ def _volume_ops() -> list[dict]:
     ]
 
 
+def _lesson_ops() -> list[dict]:
+    """Ops of the ``lesson`` part: a lesson set whole, steps added in place and removed, every
+    kind of segment (played, held, none), going to steps and off the lesson, at a changed rate,
+    and back to an absent part."""
+    cam = {"eye": [0, -190, -4], "target": [4, 0, -5.5], "up": [0, 0, 1], "fov": 28}
+    info = {"n_vertices": 8, "n_edges": 12, "n_patches": 24}
+    nodes = [
+        {"type": "node.add", "node": node, "model": "ab" * 32, "name": node, "model_info": info}
+        for node in ("face", "flap", "bed")
+    ]
+    ops = [
+        {"type": "participant.join", "participant": "p-host", "name": "Dr. Host", "role": "host"},
+        *nodes,
+        {"type": "annotation.add", "annotation": "bow", "anchor": ["flap", 3, 0.25, 0.5],
+         "text": "Cupid's bow"},
+        {"type": "incision.add", "incision": "cut", "node": "flap",
+         "points": [[0, 0.5, 0.5], [5, 0.125, 1]]},
+        {"type": "track.add", "track": "t", "node": "flap", "times": [0, 4],
+         "poses": [[1, 0, 0, 1, 0, 0, 0], [0, 0, 0, 1, 0, 0, 0]]},
+        {"type": "lesson.set", "title": "Cleft (teaching model)", "steps": [
+            {"step": "a", "title": "Before", "text": "The cleft.", "camera": cam,
+             "nodes": [["face", 1], ["flap", 0.5]], "segment": [0, 0]},
+            {"step": "b", "camera": {**cam, "fov": 30.5}, "nodes": [["flap", 1]],
+             "annotations": ["bow"], "incisions": ["cut"], "segment": [0.5, 4]},
+            {"step": "c", "camera": cam, "nodes": [], "segment": None},
+        ]},
+        {"type": "lesson.go", "step": "a"},
+        {"type": "lesson.step.add", "step": "mid", "index": 1, "camera": cam,
+         "nodes": [["bed", 0.25]], "text": "Between"},
+        {"type": "lesson.step.add", "step": "end", "camera": cam},
+        {"type": "lesson.go", "step": "b"},
+        {"type": "playback.rate", "rate": 2.0},
+        {"type": "lesson.go", "step": "b"},
+        {"type": "lesson.go", "step": "c"},
+        {"type": "lesson.go", "step": "a"},
+        {"type": "lesson.step.remove", "step": "a"},
+        {"type": "lesson.go", "step": "mid"},
+        {"type": "lesson.go", "step": None},
+        {"type": "lesson.set", "steps": [{"step": "only", "camera": cam}]},
+        {"type": "lesson.go", "step": "only"},
+        {"type": "lesson.set", "steps": []},
+        {"type": "lesson.go", "step": None},
+        {"type": "lesson.set", "title": "Again", "steps": [{"step": "x", "camera": cam}]},
+    ]  # fmt: skip
+    # The server's stamp: a step's segment starts 0.125 s after the op (write_part_golden
+    # stamps op k at 2000 + 0.125 k).
+    for seq, op in enumerate(ops, start=1):
+        if op["type"] in ("lesson.go", "playback.rate"):
+            op["at"] = 2000.0 + 0.125 * (seq + 1)
+    return ops
+
+
 def _placements() -> list[dict]:
     """``slice_placement`` of a few geometries (axis-aligned, flipped, oblique, mirrored) at
     every index axis."""
@@ -583,6 +635,11 @@ def main() -> int:
             lambda: write_part_golden(
                 OUT / "parts", "volumes", _volume_ops(), placements=_placements()
             ),
+        ),
+        (
+            "scene part lesson",
+            [OUT / "parts" / "lesson.json"],
+            lambda: write_part_golden(OUT / "parts", "lesson", _lesson_ops()),
         ),
     ]
     for label, targets, write in kinds:
