@@ -39,9 +39,11 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike
 from scipy.interpolate import RectBivariateSpline
 
 from lattice_core.mesh import LatticeMesh
@@ -134,14 +136,14 @@ class LipFrame:
         self.up = np.array([0.0, 1.0, 0.0])
         self.origin = self._scan_points(np.array([0.0]), np.array([0.0]))[0]
 
-    def column_row(self, s: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def column_row(self, s: ArrayLike, h: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         m, scan = self.marks, self.scan
         return (
             m.midline_column - np.asarray(s) / (m.lip_radius * scan.dtheta),
             m.subnasale_row + np.asarray(h) / scan.dy,
         )
 
-    def s_h(self, column: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def s_h(self, column: ArrayLike, row: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         m, scan = self.marks, self.scan
         return (
             (m.midline_column - np.asarray(column)) * m.lip_radius * scan.dtheta,
@@ -223,8 +225,16 @@ BOW_LATERAL = (5.0, -7.6)
 
 #: The cleft pose of each flap: a rotation (degrees, counter-clockwise seen from the front) about
 #: the scan's normal at its pivot, then a shift in the design plane (mm).
-ROTATION_FLAP_POSE = {"pivot": P, "angle": 12.0, "shift": (0.0, 0.0)}
-ADVANCEMENT_FLAP_POSE = {"pivot": W, "angle": -12.0, "shift": (5.0, 0.0)}
+
+
+class FlapPose(NamedTuple):
+    pivot: tuple[float, float]
+    angle: float
+    shift: tuple[float, float]
+
+
+ROTATION_FLAP_POSE = FlapPose(P, 12.0, (0.0, 0.0))
+ADVANCEMENT_FLAP_POSE = FlapPose(W, -12.0, (5.0, 0.0))
 
 #: Grid spacing (mm): fine over the lip, coarse elsewhere, growing by GROWTH per cell between.
 FINE, COARSE, GROWTH = 1.8, 8.0, 1.3
@@ -456,7 +466,7 @@ def _loop_of_cells(keep: np.ndarray, nu: int) -> list[int]:
         a = j * nu + i
         corners = (a, a + 1, a + 1 + nu, a + nu)
         for e in range(4):
-            edge = (corners[e], corners[(e + 1) % 4])
+            edge = (int(corners[e]), int(corners[(e + 1) % 4]))
             # An edge between two removed cells appears once each way: it is inside the hole.
             if edge[::-1] in directed:
                 directed.discard(edge[::-1])
@@ -509,7 +519,8 @@ class Pose:
     def quaternion(self) -> tuple[float, float, float, float]:
         angle, axis = _axis_angle(self.rotation)
         half = angle / 2
-        return (math.cos(half), *(math.sin(half) * axis))
+        x, y, z = (float(c) for c in math.sin(half) * axis)
+        return (math.cos(half), x, y, z)
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -603,18 +614,8 @@ def build(scan: FaceScan) -> TeachingModel:
     frame = LipFrame(scan, find_landmarks(scan))
     rot_block, adv_block = rotation_flap_block(), advancement_flap_block()
     poses = {
-        "rotation_flap": flap_pose(
-            frame,
-            ROTATION_FLAP_POSE["pivot"],
-            ROTATION_FLAP_POSE["angle"],
-            ROTATION_FLAP_POSE["shift"],
-        ),
-        "advancement_flap": flap_pose(
-            frame,
-            ADVANCEMENT_FLAP_POSE["pivot"],
-            ADVANCEMENT_FLAP_POSE["angle"],
-            ADVANCEMENT_FLAP_POSE["shift"],
-        ),
+        "rotation_flap": flap_pose(frame, *ROTATION_FLAP_POSE),
+        "advancement_flap": flap_pose(frame, *ADVANCEMENT_FLAP_POSE),
     }
     meshes: dict[str, LatticeMesh] = {}
     flaps = {}

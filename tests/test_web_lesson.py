@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -96,13 +94,10 @@ async def test_two_pages_walk_the_lesson_step_by_step(pages):
         diff = np.abs(a.astype(int) - b.astype(int)).max(axis=2)
         assert (diff > 2).mean() < 1e-3, f"step {step['step']}: {(diff > 2).mean():.2%} differ"
         shots.append(a)
-        if os.environ.get("LATTICE_LESSON_SHOTS"):
-            Image.fromarray(a).save(Path(os.environ["LATTICE_LESSON_SHOTS"]) / f"{i}-{step['step']}.png")
     # Every step shows something new: consecutive canvases differ.
     for i in range(1, len(shots)):
         changed = (np.abs(shots[i].astype(int) - shots[i - 1].astype(int)).max(axis=2) > 16).mean()
         assert changed > 0.01, f"step {steps[i]['step']} looks like the step before it"
-    # The repair moved the flaps: the lip differs between the cleft and the closed step.
     assert errors == []
 
 
