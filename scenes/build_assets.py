@@ -20,6 +20,9 @@ this script writes, and in scenes/assets/NOTICE.md):
   usual tolerance (the teeth).
 - ``maxilla.lat`` and ``upper_teeth.lat``: the ArtiSynth maxilla split by component: its 14
   closed components are the upper teeth, the open rest is bone. Same frame as the mandible.
+- ``lesson_*.lat`` and ``lesson.json``: the cleft-lip teaching model made from the VTK fran
+  face scan (``meshes/face_fran_cut.vtk``) by scenes/cleft_model.py, and the lesson's content
+  (scenes/lesson_assets.py).
 - ``jaw_hingeopenchew.json``: the jaw's hinge-open-chew motion (``jaw_pose_hingeopenchew.raw``)
   as track keyframes, every 10th pose (0.01 s apart), times from 0; each rotation is
   re-orthonormalised (the file prints two decimals) and the largest correction is recorded.
@@ -31,6 +34,7 @@ bytes everywhere; the conversions take minutes on two cores.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -42,6 +46,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+from scenes import lesson_assets
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 #: The shared data folder: $LATTICE_SHARED_DATA, else ../shared/data next to the repository.
@@ -242,6 +248,10 @@ BUILDERS: dict[str, Callable[[Path, Path], dict]] = {
     "maxilla.lat": build_maxilla,
     "upper_teeth.lat": build_upper_teeth,
     "jaw_hingeopenchew.json": build_track,
+    **{
+        name: functools.partial(lesson_assets.build_asset, name=name)
+        for name in lesson_assets.ASSET_NAMES
+    },
 }
 
 

@@ -1,10 +1,7 @@
-"""The assets of the cleft-lip lesson, rebuilt from the face scan in ../shared/data.
+"""The assets of the cleft-lip lesson, made from the face scan in ../shared/data; part of
+``python -m scenes.build_assets`` (``--only lesson.json`` etc. for one of them).
 
-    .venv/bin/python -m scenes.lesson_assets            # rewrite scenes/assets/lesson_*
-    .venv/bin/python -m scenes.lesson_assets --check    # rebuild in a temporary folder and
-                                                        # compare with the committed bytes
-
-What it writes (from ``meshes/face_fran_cut.vtk``, the VTK "fran" face scan; the geometry is
+What it makes (from ``meshes/face_fran_cut.vtk``, the VTK "fran" face scan; the geometry is
 :mod:`scenes.cleft_model`'s teaching model):
 
 - ``lesson_face_cleft.lat``, ``lesson_rotation_flap.lat``, ``lesson_advancement_flap.lat``,
@@ -18,13 +15,9 @@ What it writes (from ``meshes/face_fran_cut.vtk``, the VTK "fran" face scan; the
 
 from __future__ import annotations
 
-import argparse
-import filecmp
+import functools
 import hashlib
 import json
-import os
-import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -33,11 +26,8 @@ from lattice_core.codec import encode
 from lattice_core.surface import round_mesh
 from scenes import cleft_model as cm
 
-ASSETS = Path(__file__).resolve().parent / "assets"
-SHARED = Path(
-    os.environ.get("LATTICE_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data"
-)
 FACE = "meshes/face_fran_cut.vtk"
+LICENSE = "VTKData_Copyright.txt"
 TOLERANCE = 0.01  # mm, of every lattice position in the .lat files
 #: The repair on the shared timeline: the flaps move from their cleft poses (t = 0) to where the
 #: scan's lip is (t = REPAIR_SECONDS), eased in and out, in KEYFRAMES keyframes.
@@ -57,10 +47,6 @@ NODES = {
     "face_repaired": ("lesson_face_repaired.lat", "Repaired lip", SKIN),
 }
 TITLE = "Unilateral cleft-lip repair: a teaching model derived from a real face scan"
-
-
-def _say(line: str) -> None:
-    print(f"lesson_assets: {line}", file=sys.stderr, flush=True)
 
 
 def _round(values, digits: int = 6) -> list:
@@ -270,55 +256,35 @@ def content(model: cm.TeachingModel) -> dict:
     }
 
 
-def build_into(folder: Path, shared: Path = SHARED) -> list[Path]:
-    """Write every lesson asset into ``folder``; returns their paths."""
+@functools.cache
+def _model(shared: Path) -> tuple[cm.TeachingModel, str]:
+    """The teaching model of the scan in ``shared`` (built once per run) and the scan's sha256."""
     from lattice_core.dense import read_dense
 
     source = shared / FACE
-    _say(f"reading {source}")
     scan = cm.FaceScan.from_points(read_dense(source).vertices)
-    _say("building the teaching model")
-    model = cm.build(scan)
-    written = []
-    sha = hashlib.sha256(source.read_bytes()).hexdigest()
-    for node, (asset, name, _) in NODES.items():
-        data = encode(
-            model.meshes[node],
-            tolerance=TOLERANCE,
-            metadata={"name": name, "source": f"{FACE} sha256 {sha[:16]}", "model": "teaching"},
-        )
-        (folder / asset).write_bytes(data)
-        written.append(folder / asset)
-        _say(f"{asset}: {model.meshes[node].n_vertices} vertices, {len(data)} bytes")
-    doc = content(model)
-    doc["source_sha256"] = sha
-    path = folder / "lesson.json"
-    path.write_text(json.dumps(doc, indent=1) + "\n")
-    written.append(path)
-    return written
+    return cm.build(scan), hashlib.sha256(source.read_bytes()).hexdigest()
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m scenes.lesson_assets", description=__doc__)
-    parser.add_argument("--check", action="store_true", help="compare a rebuild with the assets")
-    args = parser.parse_args(argv)
-    if not (SHARED / FACE).is_file():
-        print(f"lattice: error: {SHARED / FACE} is missing (../shared/data)", file=sys.stderr)
-        return 2
-    if not args.check:
-        ASSETS.mkdir(exist_ok=True)
-        build_into(ASSETS)
-        return 0
-    with tempfile.TemporaryDirectory() as tmp:
-        differ = [
-            p.name for p in build_into(Path(tmp)) if not filecmp.cmp(p, ASSETS / p.name, False)
-        ]
-    if differ:
-        print(f"lesson assets differ from a rebuild: {', '.join(differ)}", file=sys.stderr)
-        return 1
-    _say("the committed lesson assets match a rebuild")
-    return 0
+def build_asset(shared: Path, out: Path, name: str) -> dict:
+    """Write the lesson asset ``name`` into ``out``; returns its manifest facts."""
+    model, sha = _model(shared)
+    facts = {"made_from": {FACE: sha}, "license": LICENSE}
+    if name == "lesson.json":
+        doc = content(model)
+        (out / name).write_text(json.dumps(doc, indent=1) + "\n")
+        return {**facts, "how": "tracks, landmarks, incision anchors and the lesson of the "
+                "teaching model (scenes/cleft_model.py)"}  # fmt: skip
+    node = next(n for n, (asset, _, _) in NODES.items() if asset == name)
+    mesh = model.meshes[node]
+    data = encode(mesh, tolerance=TOLERANCE, metadata={"name": NODES[node][1], "model": "teaching"})
+    (out / name).write_bytes(data)
+    return {
+        **facts,
+        "how": f"teaching model {node} (scenes/cleft_model.py): {mesh.n_vertices} lattice "
+        f"vertices, positions within {TOLERANCE} mm",
+    }
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+#: The lesson's assets, in build order.
+ASSET_NAMES = (*(asset for asset, _, _ in NODES.values()), "lesson.json")

@@ -8,13 +8,15 @@ and once every model is shown and every shown slice image has loaded, the page i
 ``OUT/<name>.png``, at tessellation n = 3 (software rendering makes the automatic level of
 detail pick less). A scene module may name the first view with ``VIEW = (eye, target)`` (world
 mm); without it the page's own framing (every model, from the front) is used. A scene with
-a timeline is shot paused at ``SHOT_AT`` seconds (default 0).
+a timeline is shot paused at ``SHOT_AT`` seconds (default 0); a scene with a lesson may name
+the step to shoot instead (``SHOT_STEP``: its camera, nodes, marks and timeline).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import sys
 import tempfile
 import time
@@ -67,11 +69,21 @@ async def shoot(name: str, out: Path, browser) -> Path:
             await page.goto(running.server.link(signer.mint(session, "host", name="Surgeon")))
             await _until(page, f"window.latticeApp && window.latticeApp.state().seq >= {seq}", 60)
             await _until(page, READY, 120)
-            await page.evaluate(
-                f"(async () => {{ const a = window.latticeApp; a.setTessellation(3);"
-                " if (a.state().playback.duration)"
-                f" {{ await a.pause(); await a.seek({getattr(module, 'SHOT_AT', 0.0)}); }} }})()"
-            )
+            step = getattr(module, "SHOT_STEP", None)
+            if step is not None:
+                await page.evaluate(
+                    f"(async () => {{ const a = window.latticeApp; a.setTessellation(3);"
+                    f" await a.lessonGo({json.dumps(step)}); }})()"
+                )
+                await _until(page, f"window.latticeApp.lesson().current === {json.dumps(step)}", 30)
+                await _until(page, READY, 120)
+            else:
+                at = getattr(module, "SHOT_AT", 0.0)
+                await page.evaluate(
+                    f"(async () => {{ const a = window.latticeApp; a.setTessellation(3);"
+                    " if (a.state().playback.duration)"
+                    f" {{ await a.pause(); await a.seek({at}); }} }})()"
+                )
             view = getattr(module, "VIEW", None)
             if view is not None:
                 await page.evaluate(f"window.latticeApp.lookAt({list(view[0])}, {list(view[1])})")
