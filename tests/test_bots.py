@@ -107,6 +107,18 @@ async def test_conference_converges_with_sane_metrics(server):
 
 
 @pytest.mark.asyncio
+async def test_lesson_steps_reach_every_bot(server):
+    report = (await run(config(server, "lesson", 6, 2.0, options={"lesson_hz": 5.0}))).report
+    assert report["passed"], report["failures"]
+    assert report["converged"] is True and report["errors"] == 0 and report["gaps"] == 0
+    steps = report["lesson"]["steps"]
+    assert steps >= 5, report["lesson"]
+    # Each lesson.go reaches the five other bots (a step is also counted if sent at the end).
+    assert report["op_fanout_ms"]["count"] >= 5 * (steps - 1), report["op_fanout_ms"]
+    assert report["op_fanout_ms"]["p99"] < 2_000
+
+
+@pytest.mark.asyncio
 async def test_slices_reach_every_bot_with_their_images(server):
     report = (await run(config(server, "slices", 5, 2.0, options={"slice_hz": 5.0}))).report
     assert report["passed"], report["failures"]

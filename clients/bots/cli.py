@@ -40,6 +40,7 @@ _OPTION_FLAGS = (
     ("--catchup-timeout", float, "extra seconds the slow reader gets to converge (default 60)"),
     ("--slice-hz", float, "slice moves per second of the slices scenario's presenter (def. 4)"),
     ("--slice-pixels", int, "in-plane samples of the slices scenario's volume (default 256)"),
+    ("--lesson-hz", float, "steps per second of the lesson scenario's presenter (default 2)"),
 )
 
 

@@ -33,6 +33,7 @@ class Options:
     slice_hz: slice-plane moves per second of the slices scenario's presenter (every tenth
         one a window change).
     slice_pixels: in-plane samples of that scenario's volume (the head phantom, square slices).
+    lesson_hz: steps per second of the lesson scenario's presenter.
     """
 
     drag_hz: float = 30.0
@@ -52,6 +53,7 @@ class Options:
     catchup_timeout: float = 60.0
     slice_hz: float = 4.0
     slice_pixels: int = 256
+    lesson_hz: float = 2.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -72,6 +74,7 @@ class Options:
             ("catchup_timeout", self.catchup_timeout > 0),
             ("slice_hz", self.slice_hz > 0),
             ("slice_pixels", 8 <= self.slice_pixels <= 1024),
+            ("lesson_hz", self.lesson_hz > 0),
         )
         for name, ok in checks:
             if not ok:

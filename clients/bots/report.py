@@ -187,6 +187,11 @@ def _scenario_sections(
         report["slices"] = total
         if total["moves"] and not total["images"]:
             failures.append(f"{total['moves']} slice moves, and no image arrived")
+    taught = [s["lesson"] for s in sessions.values() if "lesson" in s]
+    if taught:
+        report["lesson"] = {"steps": sum(s["steps"] for s in taught), "sessions": len(taught)}
+        if not report["lesson"]["steps"]:
+            failures.append("the lesson scenario's presenter took no step")
     for session, s in sorted(sessions.items()):
         if "abuse" in s:
             report["abuse"] = s["abuse"]

@@ -15,6 +15,8 @@ Behaviours (each a loop, cancelled when the load phase ends):
 - viewers only watch. The slow reader sends a pointer every second, as a participant does.
 - slices (the ``slices`` scenario): the presenter moves a CT volume's axial plane at
   ``slice_hz``, and every other bot downloads the image of each move, as a browser does.
+- lesson (the ``lesson`` scenario, clients/bots/lesson.py): the presenter steps through a
+  lesson at ``lesson_hz``.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import aiohttp
 from clients.bots.abuse import run_probes
 from clients.bots.bot import Bot, SessionRun
 from clients.bots.isolated import IsolatedBot
+from clients.bots.lesson import lesson
 from clients.bots.metrics import CLOCK, process_cpu_seconds, process_run_delay_seconds
 
 GESTURE = 60  # drag frames per gesture (2 s at 30 Hz); each gesture ends with one durable op
@@ -512,4 +515,5 @@ SCENARIOS: dict[str, Scenario] = {
     "slow-reader": slow_reader,
     "abuse": abuse,
     "slices": slices,
+    "lesson": lesson,
 }
