@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 ROLES = ("host", "presenter", "editor", "viewer", "bot")
@@ -237,3 +237,21 @@ def read_role(value: Any, field: str = "role") -> str:
     if value not in ROLES:
         raise OpRejected("bad_value", f"{field}={describe(value)} is not one of {', '.join(ROLES)}")
     return value
+
+
+def int_triple(values: Iterable) -> tuple[int, int, int]:
+    """Three ints from stored or already validated data (ValueError if not three)."""
+    a, b, c = values
+    return int(a), int(b), int(c)
+
+
+def float_triple(values: Iterable) -> tuple[float, float, float]:
+    """Three floats from stored or already validated data (ValueError if not three)."""
+    a, b, c = values
+    return float(a), float(b), float(c)
+
+
+def float_pair(values: Iterable) -> tuple[float, float]:
+    """Two floats from stored or already validated data (ValueError if not two)."""
+    a, b = values
+    return float(a), float(b)

@@ -63,7 +63,9 @@ def node_matrices(scene: Scene, node_id: str, positions: np.ndarray) -> np.ndarr
     matrices = np.broadcast_to(np.asarray(node.transform).reshape(4, 4), (len(positions), 4, 4))
     for _, track in sorted(scene.tracks.items()):
         if track.node == node_id:
-            matrices = matrices @ pose_matrices(track.times, track.poses, positions)
+            matrices = matrices @ pose_matrices(
+                np.asarray(track.times), np.asarray(track.poses), positions
+            )
     if node.parent is not None:
         matrices = node_matrices(scene, node.parent, positions) @ matrices
     return np.array(matrices)

@@ -23,6 +23,7 @@ import json
 from collections.abc import Awaitable, Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 from aiohttp import web
 
@@ -253,17 +254,15 @@ async def _post_reconstruct(request: web.Request) -> web.Response:
         return _not_found(request)
     body = await json_body(request)
     options = _reconstruct_options(body)
-    node = {
+    node: dict[str, Any] = {
         "type": "node.add",
         "node": read_id(body.get("node"), "node"),
         "name": read_text(body.get("name", ""), "name", MAX_NAME_LEN),
     }
-    for key, reader in (
-        ("color", lambda v: read_floats(v, "color", 3, 0.0, 1.0)),
-        ("opacity", lambda v: read_float(v, "opacity", 0.0, 1.0)),
-    ):
-        if key in body:
-            node[key] = list(reader(body[key])) if key == "color" else reader(body[key])
+    if "color" in body:
+        node["color"] = list(read_floats(body["color"], "color", 3, 0.0, 1.0))
+    if "opacity" in body:
+        node["opacity"] = read_float(body["opacity"], "opacity", 0.0, 1.0)
     room = await server.room(claims.session)
     if node["node"] in room.scene.nodes:
         raise OpRejected("exists", f"node={node['node']!r} already exists")

@@ -30,6 +30,7 @@ import numpy as np
 
 from lattice_core.atomic import TEMP_PREFIX, atomic_write, fsync_folder, remove_stale_temporaries
 from lattice_core.volume.data import Volume, VolumeError
+from session.fields import float_pair, float_triple, int_triple
 from session.models import FILE_MODE, is_sha256, private_folder
 
 #: Sample types a stored volume may have (what the readers produce).
@@ -84,15 +85,15 @@ class VolumeEntry:
     def from_json(cls, data: dict) -> VolumeEntry:
         entry = cls(
             sha256=str(data["sha256"]),
-            shape=tuple(int(n) for n in data["shape"]),
+            shape=int_triple(data["shape"]),
             dtype=str(data["dtype"]),
             affine=tuple(float(x) for x in data["affine"]),
             modality=str(data["modality"]),
             space=None if data["space"] is None else str(data["space"]),
-            spacing=tuple(float(x) for x in data["spacing"]),
-            index_axes=tuple(int(a) for a in data["index_axes"]),
-            window=tuple(float(x) for x in data["window"]),
-            value_range=tuple(float(x) for x in data["value_range"]),
+            spacing=float_triple(data["spacing"]),
+            index_axes=int_triple(data["index_axes"]),
+            window=float_pair(data["window"]),
+            value_range=float_pair(data["value_range"]),
             size=int(data["size"]),
             sessions=tuple(data.get("sessions", ())),
         )
@@ -276,7 +277,7 @@ def _parse(
         affine=affine,
         modality=volume.modality,
         space=volume.metadata.get("space"),
-        spacing=tuple(round(float(s), 9) for s in volume.spacing),
+        spacing=float_triple(round(float(s), 9) for s in volume.spacing),
         index_axes=anatomical_axes(volume.affine),
         window=(float(width), float(level)),
         value_range=(float(data.min()), float(data.max())),

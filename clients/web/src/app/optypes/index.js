@@ -4,3 +4,4 @@
 
 import "./motion.js";
 import "./volumes.js";
+import "./lesson.js";
