@@ -6,6 +6,10 @@ is compact JSON with sorted keys:
     {"exp": unix s, "iat": unix s, "n": participant name, "p": participant id,
      "r": role, "s": session id (or "*" for an admin token), "v": 1}
 
+plus ``"m": true`` in a reusable token (absent otherwise): a link for any number of people,
+each page that opens it a participant of its own (:meth:`Claims.join_identity`). An empty
+``n`` leaves the name to the joining client (its hello's ``name``).
+
 The secret is 32 random bytes stored hex-encoded in ``DATA/secret.key``, created on first use
 with mode 0600; a key file readable by group or others is refused. Verification is constant
 time; every failure raises :class:`AuthError` with a code (``bad_token``, ``forged``,
@@ -26,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from session.clock import Clock, MonotonicClock
+from session.fields import MAX_NAME_LEN, read_text
 from session.ops import ROLES, OpRejected, read_id
 
 TOKEN_VERSION = 1
@@ -52,10 +57,29 @@ class Claims:
     name: str
     expires: float
     issued: float
+    reusable: bool = False
 
     @property
     def is_admin(self) -> bool:
         return self.session == ADMIN_SESSION
+
+    def join_identity(self, name: object, guest: object, client: str) -> tuple[str, str]:
+        """The participant id and display name a hello with this token joins as.
+
+        A token names one participant; a reusable one is a prefix, and each ``guest`` key (a
+        secret the page keeps and never shows; the hello's ``client`` id when it sends none)
+        becomes a participant of its own: ``<prefix>.<12 hex of sha256(guest)>``. The name is
+        the token's, else the hello's ``name``, else ``<role>-<last 4 of the id>``.
+
+        Accepts untrusted hello fields; raises OpRejected naming the field.
+        """
+        given = "" if name is None else read_text(name, "name", MAX_NAME_LEN).strip()
+        participant = self.participant
+        if self.reusable:
+            key = client if guest is None else read_id(guest, "guest")
+            digest = hashlib.sha256(key.encode()).hexdigest()[:12]
+            participant = f"{participant[:51]}.{digest}"
+        return participant, self.name or given or f"{self.role}-{participant[-4:]}"
 
 
 def _b64(data: bytes) -> str:
@@ -91,11 +115,14 @@ class TokenSigner:
         participant: str | None = None,
         name: str = "",
         ttl: float = DEFAULT_TTL,
+        reusable: bool = False,
     ) -> str:
         """A token for ``session`` (or ADMIN_SESSION) and ``role``, valid for ``ttl`` seconds.
 
         ``participant`` defaults to a fresh random id, so every token is a new participant
         unless the caller reuses an id (e.g. to rejoin as the same person with a new token).
+        ``reusable``: every page that joins with it is a new participant (its id prefixed with
+        ``participant``). Without a ``name`` the joining client names itself.
         """
         if role not in ROLES:
             raise ValueError(f"role={role!r} is not one of {', '.join(ROLES)}")
@@ -106,19 +133,18 @@ class TokenSigner:
         participant = participant or "p-" + secrets.token_hex(6)
         read_id(participant, "participant")
         now = self._clock.now()
-        payload = json.dumps(
-            {
-                "exp": round(now + ttl, 3),
-                "iat": round(now, 3),
-                "n": name or f"{role}-{participant[-4:]}",
-                "p": participant,
-                "r": role,
-                "s": session,
-                "v": TOKEN_VERSION,
-            },
-            separators=(",", ":"),
-            sort_keys=True,
-        ).encode()
+        claims: dict = {
+            "exp": round(now + ttl, 3),
+            "iat": round(now, 3),
+            "n": name,
+            "p": participant,
+            "r": role,
+            "s": session,
+            "v": TOKEN_VERSION,
+        }
+        if reusable:
+            claims["m"] = True
+        payload = json.dumps(claims, separators=(",", ":"), sort_keys=True).encode()
         return _b64(payload) + "." + _b64(self._sign(payload))
 
     def verify(self, token: object, *, session: str | None = None) -> Claims:
@@ -147,12 +173,15 @@ class TokenSigner:
                 name=data["n"],
                 expires=float(data["exp"]),
                 issued=float(data["iat"]),
+                reusable=data.get("m", False),
             )
             version = data["v"]
         except (ValueError, KeyError, TypeError) as exc:
             raise AuthError("bad_token", f"token payload is malformed: {exc!r}") from exc
         if version != TOKEN_VERSION or claims.role not in ROLES:
             raise AuthError("bad_token", f"token version {version!r} or role is not supported")
+        if not isinstance(claims.name, str) or not isinstance(claims.reusable, bool):
+            raise AuthError("bad_token", "token name must be a string and 'm' a boolean")
         try:
             read_id(claims.participant, "participant")
         except OpRejected as exc:

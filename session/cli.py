@@ -124,13 +124,12 @@ async def _serve(args: argparse.Namespace) -> int:
 
         session = await setup_demo(running.server, anatomy=args.demo_anatomy)
         signer = running.server.signer
-        print(
-            f"presenter: {running.server.link(signer.mint(session, 'presenter', name='Presenter'))}"
-        )
-        print(
-            f"viewer:    {running.server.link(signer.mint(session, 'viewer', name='Viewer'))}",
-            flush=True,
-        )
+        link = running.server.link
+        print(f"host:      {link(signer.mint(session, 'host', name='Host'))}")
+        print(f"presenter: {link(signer.mint(session, 'presenter', name='Presenter'))}")
+        # One link for the whole audience: each page that opens it is a participant who is
+        # asked for a name.
+        print(f"viewers:   {link(signer.mint(session, 'viewer', reusable=True))}", flush=True)
     # Everything allocated so far (modules, the demo's models) lives as long as the server: keep
     # it out of the collector's scans, which otherwise stall the event loop (bench/load.py saw
     # 89 ms pauses with 1,000 clients).
@@ -151,6 +150,11 @@ def add_token(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--role", default="viewer", choices=ROLES, help="default viewer")
     parser.add_argument("--name", default="", help="participant name shown to others")
     parser.add_argument("--participant", help="participant id (default: a new random one)")
+    parser.add_argument(
+        "--reusable",
+        action="store_true",
+        help="a link for several people: every page that opens it is a participant of its own",
+    )
     parser.add_argument(
         "--ttl",
         type=float,
@@ -178,7 +182,12 @@ def run_token(args: argparse.Namespace) -> int:
     if not args.session:
         raise SystemExit("lattice token: --session is required (or --admin)")
     token = signer.mint(
-        args.session, args.role, name=args.name, ttl=args.ttl, participant=args.participant
+        args.session,
+        args.role,
+        name=args.name,
+        ttl=args.ttl,
+        participant=args.participant,
+        reusable=args.reusable,
     )
     created = asyncio.run(ensure_session(args.data, args.session))
     if created:

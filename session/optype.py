@@ -88,6 +88,8 @@ class EphemeralKind:
     check: ``check(scene, payload)`` raises OpRejected when the frame does not fit the scene.
     key: the payload field that, with sender and kind, identifies frames that replace each
         other in a send queue (None: one per sender and kind).
+    sticky: the room keeps each sender's newest frame of this kind (while the sender is
+        online) and sends it to every connection that joins; only for kinds without a key.
     """
 
     name: str
@@ -96,6 +98,7 @@ class EphemeralKind:
     roles: frozenset[str]
     check: Callable[[Scene, dict], None] | None = None
     key: str | None = None
+    sticky: bool = False
 
 
 OP_TYPES: dict[str, OpType] = {}

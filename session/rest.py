@@ -26,6 +26,7 @@ from aiohttp.abc import AbstractAccessLogger
 
 from lattice_core.atomic import TEMP_PREFIX
 from session.auth import AuthError, Claims
+from session.fields import read_bool
 from session.jobs import Busy
 from session.models import DENSE_FORMATS, FILE_MODE, ModelEntry, ModelError, is_sha256
 from session.ops import ROLES, OpRejected, read_float, read_id, read_int
@@ -326,9 +327,15 @@ async def _post_token(request: web.Request) -> web.Response:
                 "a host mints tokens for new participants only",
             )
     ttl = read_float(body.get("ttl", 8 * 3600.0), "ttl", 1.0, 30 * 86400.0)
+    reusable = read_bool(body.get("reusable", False), "reusable")
     try:
         token = server.signer.mint(
-            session, role, name=str(body.get("name", ""))[:200], ttl=ttl, participant=participant
+            session,
+            role,
+            name=str(body.get("name", ""))[:200],
+            ttl=ttl,
+            participant=participant,
+            reusable=reusable,
         )
     except ValueError as exc:
         raise OpRejected("bad_value", str(exc)) from exc

@@ -170,6 +170,8 @@ class Room:
         self.committed = 0
         self.connections: set[Connection] = set()
         self._online: dict[str, int] = {}
+        # h/ux: the newest frame of each sticky ephemeral kind per sender, for late joiners.
+        self._sticky: dict[tuple[str, str], bytes] = {}
         self._windows: dict[tuple[str, str], _Window] = {}
         self._waiting_acks: dict[int, list[tuple[Connection, int]]] = {}
         self._ring: deque[tuple[int, bytes]] = deque(maxlen=config.ring_ops)
@@ -581,9 +583,19 @@ class Room:
             self._online[pid] = count
             return
         self._online.pop(pid, None)
+        for key in [key for key in self._sticky if key[0] == pid]:  # h/ux
+            del self._sticky[key]
         person = self.scene.participants.get(pid)
         if person is not None and person.online and not self._closing and self.failed is None:
             self.submit_system({"type": "participant.leave", "participant": pid})
+
+    def send_presence(self, conn: Connection) -> None:
+        """h/ux: queue for a joining connection the newest sticky ephemeral frame (camera,
+        follow, following) of every other participant online, so that it shows the presenter's
+        view at once instead of at the presenter's next move."""
+        for (sender, kind), data in self._sticky.items():
+            if sender != conn.participant:
+                conn.send_ephemeral((sender, kind, None), data)
 
     def ephemeral(self, conn: Connection, frame: dict) -> None:
         """Validate, stamp and fan out one ephemeral frame to every other connection."""
@@ -601,6 +613,8 @@ class Room:
             out["ct"] = ops_mod.read_float(frame["ct"], "ct")
         data = encode_frame(out)
         key = (pid, kind.name, None if kind.key is None else payload[kind.key])
+        if kind.sticky:  # h/ux
+            self._sticky[(pid, kind.name)] = data
         for other in self.connections:
             if other is not conn:
                 other.send_ephemeral(key, data)

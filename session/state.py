@@ -62,6 +62,7 @@ class Node:
     vertices: Mapping[int, tuple[float, float, float]] = field(default_factory=dict)
     vertex_weights: Mapping[int, float] = field(default_factory=dict)
     edge_weights: Mapping[int, float] = field(default_factory=dict)
+    locked: bool = False  # clicks pass through it (node.lock)
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,13 +115,21 @@ class Playback:
         return seg.position + seg.rate * max(0.0, t - seg.anchor)
 
 
+Anchor = tuple[str, int, float, float]
+
+
 @dataclass(frozen=True, slots=True)
 class Annotation:
-    anchor: tuple[str, int, float, float]
+    """A note pinned at ``anchor``, or a measurement (``kind`` distance or angle) between it and
+    ``anchors`` (session.optypes.marks)."""
+
+    anchor: Anchor
     text: str
     by: str
     created: float
     edited: float
+    kind: str = "note"
+    anchors: tuple[Anchor, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,6 +238,7 @@ def node_with(node: Node, **changes: Any) -> Node:
         get("vertices", node.vertices),
         get("vertex_weights", node.vertex_weights),
         get("edge_weights", node.edge_weights),
+        get("locked", node.locked),
     )
 
 
@@ -325,20 +335,42 @@ def _sorted_pairs(mapping: Mapping[int, Any]) -> list:
     return [[k, *v] if isinstance(v, tuple) else [k, v] for k, v in sorted(mapping.items())]
 
 
+def _annotation_to_wire(a: Annotation) -> dict:
+    wire = {"anchor": list(a.anchor), "by": a.by, "created": a.created, "edited": a.edited}
+    if a.kind != "note":  # notes keep the keys they had before measurements existed
+        wire["anchors"] = [list(anchor) for anchor in a.anchors]
+        wire["kind"] = a.kind
+    wire["text"] = a.text
+    return dict(sorted(wire.items()))
+
+
+def _node_to_wire(n: Node) -> dict:
+    wire = {
+        "color": list(n.color),
+        "edge_weights": _sorted_pairs(n.edge_weights),
+        "model": n.model,
+        "name": n.name,
+        "opacity": n.opacity,
+        "parent": n.parent,
+        "transform": list(n.transform),
+        "vertex_weights": _sorted_pairs(n.vertex_weights),
+        "vertices": _sorted_pairs(n.vertices),
+        "visible": n.visible,
+    }
+    if n.locked:  # absent when unlocked, so scenes without locks encode as before
+        wire["locked"] = True
+    return dict(sorted(wire.items()))
+
+
+def _read_anchor(value: Any) -> Anchor:
+    return (value[0], int(value[1]), float(value[2]), float(value[3]))
+
+
 def scene_to_wire(scene: Scene) -> dict:
     """The canonical plain structure of the scene (maps with sorted keys, lists, scalars)."""
     pb = scene.playback
     wire = {
-        "annotations": {
-            k: {
-                "anchor": list(a.anchor),
-                "by": a.by,
-                "created": a.created,
-                "edited": a.edited,
-                "text": a.text,
-            }
-            for k, a in sorted(scene.annotations.items())
-        },
+        "annotations": {k: _annotation_to_wire(a) for k, a in sorted(scene.annotations.items())},
         "chat": [{"by": m.by, "text": m.text, "ts": m.ts} for m in scene.chat],
         "chat_total": scene.chat_total,
         "incisions": {
@@ -355,21 +387,7 @@ def scene_to_wire(scene: Scene) -> dict:
             k: {"n_edges": m.n_edges, "n_patches": m.n_patches, "n_vertices": m.n_vertices}
             for k, m in sorted(scene.models.items())
         },
-        "nodes": {
-            k: {
-                "color": list(n.color),
-                "edge_weights": _sorted_pairs(n.edge_weights),
-                "model": n.model,
-                "name": n.name,
-                "opacity": n.opacity,
-                "parent": n.parent,
-                "transform": list(n.transform),
-                "vertex_weights": _sorted_pairs(n.vertex_weights),
-                "vertices": _sorted_pairs(n.vertices),
-                "visible": n.visible,
-            }
-            for k, n in sorted(scene.nodes.items())
-        },
+        "nodes": {k: _node_to_wire(n) for k, n in sorted(scene.nodes.items())},
         "participants": {
             k: {"kicked": p.kicked, "name": p.name, "online": p.online, "role": p.role}
             for k, p in sorted(scene.participants.items())
@@ -429,6 +447,7 @@ def scene_from_wire(wire: Mapping) -> Scene:
                 {int(r[0]): tuple(map(float, r[1:4])) for r in n["vertices"]},
                 {int(r[0]): float(r[1]) for r in n["vertex_weights"]},
                 {int(r[0]): float(r[1]) for r in n["edge_weights"]},
+                bool(n.get("locked", False)),
             )
             for k, n in wire["nodes"].items()
         }
@@ -451,11 +470,13 @@ def scene_from_wire(wire: Mapping) -> Scene:
         part = "annotations"
         annotations = {
             k: Annotation(
-                (a["anchor"][0], int(a["anchor"][1]), float(a["anchor"][2]), float(a["anchor"][3])),
+                _read_anchor(a["anchor"]),
                 a["text"],
                 a["by"],
                 float(a["created"]),
                 float(a["edited"]),
+                a.get("kind", "note"),
+                tuple(_read_anchor(anchor) for anchor in a.get("anchors", ())),
             )
             for k, a in wire["annotations"].items()
         }

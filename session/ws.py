@@ -291,14 +291,19 @@ async def _hello(server: SessionServer, conn: Connection, frame: dict) -> Room |
             frame="hello",
         )
         return None
+    try:  # h/ux: reusable links and self-named guests (auth.Claims.join_identity)
+        participant, name = claims.join_identity(frame.get("name"), frame.get("guest"), client)
+    except OpRejected as exc:
+        _fatal(conn, CLOSE_PROTOCOL, exc.code, exc.message, frame="hello")
+        return None
     conn.session = claims.session
-    conn.participant = claims.participant
+    conn.participant = participant
     conn.client_id = client
     conn.token_role = claims.role
     conn.expires = claims.expires
     conn.state = ConnState.LIVE
     try:
-        room.attach(conn, claims.name, claims.role, resume)
+        room.attach(conn, name, claims.role, resume)
     except OpRejected as exc:
         conn.state = ConnState.AWAITING_HELLO
         _fatal(conn, CLOSE_FORBIDDEN, exc.code, exc.message, frame="hello")
@@ -308,4 +313,5 @@ async def _hello(server: SessionServer, conn: Connection, frame: dict) -> Room |
         return None
     if inline_models:
         await server.send_inline_models(conn, room)
+    room.send_presence(conn)  # h/ux: after the models frame, which must follow the snapshot
     return room

@@ -308,8 +308,109 @@ REJECTIONS = [
         "annotation-edit-empty",
         {"type": "annotation.edit", "annotation": "a1"},
         "missing_field",
-        "'text' or 'anchor'",
+        "'text', 'anchor' or 'anchors'",
     ),
+    (
+        "measure-kind",
+        {
+            "type": "annotation.add",
+            "annotation": "m",
+            "anchor": ["n1", 0, 0, 0],
+            "text": "",
+            "kind": "volume",
+            "anchors": [],
+        },
+        "bad_value",
+        "kind='volume' is not one of note, distance, angle",
+    ),  # fmt: skip
+    (
+        "measure-anchor-count",
+        {
+            "type": "annotation.add",
+            "annotation": "m",
+            "anchor": ["n1", 0, 0, 0],
+            "text": "",
+            "kind": "angle",
+            "anchors": [["n1", 1, 0, 0]],
+        },
+        "out_of_range",
+        "anchors has 1 items; expected 2..2",
+    ),  # fmt: skip
+    (
+        "measure-no-anchors",
+        {
+            "type": "annotation.add",
+            "annotation": "m",
+            "anchor": ["n1", 0, 0, 0],
+            "text": "",
+            "kind": "distance",
+        },
+        "missing_field",
+        "needs field 'anchors'",
+    ),  # fmt: skip
+    (
+        "note-with-anchors",
+        {
+            "type": "annotation.add",
+            "annotation": "m",
+            "anchor": ["n1", 0, 0, 0],
+            "text": "",
+            "anchors": [["n1", 1, 0, 0]],
+        },
+        "out_of_range",
+        "anchors has 1 items; expected 0..0",
+    ),  # fmt: skip
+    (
+        "measure-anchor-patch",
+        {
+            "type": "annotation.add",
+            "annotation": "m",
+            "anchor": ["n1", 0, 0, 0],
+            "text": "",
+            "kind": "distance",
+            "anchors": [["n1", 30, 0, 0]],
+        },
+        "out_of_range",
+        "anchors[0] patch=30",
+    ),  # fmt: skip
+    (
+        "measure-anchor-u",
+        {
+            "type": "annotation.add",
+            "annotation": "m",
+            "anchor": ["n1", 0, 0, 0],
+            "text": "",
+            "kind": "distance",
+            "anchors": [["n1", 0, 0, float("nan")]],
+        },
+        "not_finite",
+        "anchors[0][3]=nan",
+    ),  # fmt: skip
+    (
+        "note-edit-anchors",
+        {"type": "annotation.edit", "annotation": "a1", "anchors": [["n1", 1, 0, 0]]},
+        "out_of_range",
+        "a note has 0",
+    ),
+    (
+        "incision-edit-empty",
+        {"type": "incision.edit", "incision": "zz"},
+        "missing_field",
+        "'points' or 'closed'",
+    ),
+    (
+        "incision-edit-unknown",
+        {"type": "incision.edit", "incision": "zz", "closed": True},
+        "not_found",
+        "incision='zz'",
+    ),
+    (
+        "lock-type",
+        {"type": "node.lock", "node": "n1", "locked": 1},
+        "wrong_type",
+        "locked=1",
+    ),
+    ("lock-node", {"type": "node.lock", "node": "zz", "locked": True}, "not_found", "node='zz'"),
     ("annotation-unknown", {"type": "annotation.remove", "annotation": "zz"}, "not_found", "zz"),
     (
         "incision-points",
@@ -539,6 +640,51 @@ def test_node_remove_takes_its_anchors_along():
     log.do({"type": "node.remove", "node": "n2"})
     log.do({"type": "node.remove", "node": "n1"})
     assert not log.scene.annotations and not log.scene.incisions and not log.scene.tracks
+
+
+def test_measurements_locks_and_incision_edits_encode_only_when_used():
+    log = base_log()
+    plain = scene_to_wire(log.scene)
+    assert set(plain["annotations"]["a1"]) == {"anchor", "by", "created", "edited", "text"}
+    assert "locked" not in plain["nodes"]["n1"]
+    log.do({"type": "node.add", "node": "n2", "model": SHA2})
+    log.do(
+        {"type": "annotation.add", "annotation": "d", "anchor": ["n1", 0, 0.1, 0.2], "text": "",
+         "kind": "distance", "anchors": [["n2", 5, 0.5, 0.5]]}
+    )  # fmt: skip
+    log.do(
+        {"type": "annotation.add", "annotation": "g", "anchor": ["n1", 0, 0, 0], "text": "gonial",
+         "kind": "angle", "anchors": [["n1", 1, 0, 0], ["n1", 2, 1, 1]]}
+    )  # fmt: skip
+    log.do(
+        {
+            "type": "annotation.edit",
+            "annotation": "g",
+            "anchors": [["n1", 4, 0, 0], ["n1", 5, 1, 1]],
+        }
+    )
+    log.do({"type": "node.lock", "node": "n1", "locked": True})
+    log.do(
+        {"type": "incision.add", "incision": "i", "node": "n1", "points": [[0, 0, 0], [1, 1, 1]]}
+    )
+    log.do({"type": "incision.edit", "incision": "i", "closed": True})
+    log.do({"type": "incision.edit", "incision": "i", "points": [[2, 0, 0], [3, 0, 0], [4, 0, 0]]})
+    wire = scene_to_wire(log.scene)
+    assert wire["annotations"]["d"]["kind"] == "distance"
+    assert wire["annotations"]["d"]["anchors"] == [["n2", 5, 0.5, 0.5]]
+    assert wire["annotations"]["g"]["anchors"][0] == ["n1", 4, 0.0, 0.0]
+    assert list(wire["annotations"]["g"]) == sorted(wire["annotations"]["g"])
+    assert wire["nodes"]["n1"]["locked"] is True and list(wire["nodes"]["n1"]) == sorted(
+        wire["nodes"]["n1"]
+    )
+    assert wire["incisions"]["i"]["closed"] is True and len(wire["incisions"]["i"]["points"]) == 3
+    data = encode_scene(log.scene)
+    assert encode_scene(scene_from_wire(msgpack.unpackb(data, raw=False))) == data
+    log.do({"type": "node.lock", "node": "n1", "locked": False})
+    assert "locked" not in scene_to_wire(log.scene)["nodes"]["n1"]
+    # A measurement goes with either of the nodes it is anchored on.
+    log.do({"type": "node.remove", "node": "n2"})
+    assert set(log.scene.annotations) == {"a1", "g"}
 
 
 def test_chat_keeps_the_newest_messages():

@@ -121,7 +121,11 @@ def _remove(scene: Scene, op: Mapping) -> Scene:
     # Everything anchored on the node goes with it, so no anchor ever dangles.
     nodes = {k: n for k, n in scene.nodes.items() if k != node_id}
     tracks = {k: t for k, t in scene.tracks.items() if t.node != node_id}
-    annotations = {k: a for k, a in scene.annotations.items() if a.anchor[0] != node_id}
+    annotations = {
+        k: a
+        for k, a in scene.annotations.items()
+        if a.anchor[0] != node_id and all(anchor[0] != node_id for anchor in a.anchors)
+    }
     incisions = {k: i for k, i in scene.incisions.items() if i.node != node_id}
     return replace(scene, nodes=nodes, tracks=tracks, annotations=annotations, incisions=incisions)
 
@@ -146,6 +150,7 @@ _transform = _property("transform", read_transform)
 _opacity = _property("opacity", lambda v: read_float(v, "opacity", 0.0, 1.0))
 _visibility = _property("visible", lambda v: read_bool(v, "visible"))
 _color = _property("color", lambda v: read_floats(v, "color", 3, 0.0, 1.0))
+_lock = _property("locked", lambda v: read_bool(v, "locked"))
 
 
 # -- lattice edits ------------------------------------------------------------------------------
@@ -219,6 +224,8 @@ OP_TYPES = (
     OpType("node.opacity", ("node", "opacity"), *_opacity, CONTENT_ROLES),
     OpType("node.visibility", ("node", "visible"), *_visibility, CONTENT_ROLES),
     OpType("node.color", ("node", "color"), *_color, CONTENT_ROLES),
+    # Who stages the view decides which models clicks pass through (pins, pointers, measures).
+    OpType("node.lock", ("node", "locked"), *_lock, STAGE_ROLES),
     OpType("lattice.move", ("node", "indices", "positions"), _move_schema, _move, CONTENT_ROLES),
     OpType(
         "lattice.weights",

@@ -1,4 +1,6 @@
-"""Ephemeral kinds: pointers, cameras, follow requests and in-progress drags (never logged)."""
+"""Ephemeral kinds: pointers, cameras, follow requests, who follows, and in-progress drags
+(never logged). The newest camera, follow and following frame of each participant is sticky: a
+page that joins gets them at once (docs/protocol.md section 5)."""
 
 from __future__ import annotations
 
@@ -46,8 +48,10 @@ def _drag_check(scene: Scene, payload: dict) -> None:
 
 EPHEMERAL_KINDS = (
     EphemeralKind("pointer", ("anchor",), _pointer, ALL_ROLES),
-    EphemeralKind("camera", ("eye", "target", "up", "fov"), _camera, ALL_ROLES),
-    EphemeralKind("follow", ("on",), _follow, frozenset({"host", "presenter"})),
+    EphemeralKind("camera", ("eye", "target", "up", "fov"), _camera, ALL_ROLES, sticky=True),
+    EphemeralKind("follow", ("on",), _follow, frozenset({"host", "presenter"}), sticky=True),
+    # Whether the sender's view follows the presenter's camera (shown in the people list).
+    EphemeralKind("following", ("on",), _follow, ALL_ROLES, sticky=True),
     # Whoever may set a node's transform may show a drag of it.
     EphemeralKind(
         "drag", ("node", "transform", "end"), _drag, CONTENT_ROLES, check=_drag_check, key="node"
