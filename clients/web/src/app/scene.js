@@ -27,8 +27,18 @@ const MAX_LEAD = 60.0;
  * @property {Map<number, number[]>} vertices   lattice vertex overrides
  * @property {Map<number, number>} vertexWeights
  * @property {Map<number, number>} edgeWeights
+ * @property {boolean} locked  clicks pass through it (node.lock)
  * @typedef {{node: string, times: number[], poses: number[][]}} Track
- * @typedef {{anchor: [string, number, number, number], text: string, by: string, created: number, edited: number}} Annotation
+ * @typedef {[string, number, number, number]} Anchor  node, patch, u, v
+ * @typedef {object} Annotation  a note pinned at `anchor`, or a measurement (kind distance:
+ *   anchor to anchors[0]; angle: at anchors[0] between anchor and anchors[1])
+ * @property {Anchor} anchor
+ * @property {string} text
+ * @property {string} by
+ * @property {number} created
+ * @property {number} edited
+ * @property {"note" | "distance" | "angle"} kind
+ * @property {Anchor[]} anchors
  * @typedef {{node: string, points: [number, number, number][], closed: boolean, by: string, created: number}} Incision
  * @typedef {{by: string, text: string, ts: number}} ChatMessage
  * @typedef {{name: string, role: string, online: boolean, kicked: boolean}} Participant
@@ -43,6 +53,9 @@ const MAX_LEAD = 60.0;
  * @property {number} chatTotal
  * @property {Map<string, Participant>} participants
  */
+
+/** Annotation kind -> how many anchors it has besides `anchor` (session/optypes/marks.py). */
+export const ANNOTATION_KINDS = { note: 0, distance: 1, angle: 2 };
 
 /** An op that does not fit the scene; nothing was changed. */
 export class OpRejected extends Error {
@@ -131,7 +144,9 @@ function schedule(scene, op, playing, position, rate) {
   }
   const pb = scene.playback;
   const before = segmentAt(pb, at);
-  const here = rawPosition(pb, at);
+  // The timeline position at `at` (clamped to the tracks, or wrapped when looping), as
+  // session/optypes/timeline.py's _schedule takes it: not the raw position.
+  const here = playbackPosition(scene, at);
   const newest = pb.current;
   /** @type {Segment} */
   const segment = [
@@ -182,6 +197,7 @@ const HANDLERS = {
       vertices: new Map(),
       vertexWeights: new Map(),
       edgeWeights: new Map(),
+      locked: false,
     });
   },
   "node.remove"(scene, op) {
@@ -193,7 +209,9 @@ const HANDLERS = {
     scene.nodes.delete(op.node);
     // Everything anchored on the node goes with it, so no anchor ever dangles.
     for (const [k, t] of scene.tracks) if (t.node === op.node) scene.tracks.delete(k);
-    for (const [k, a] of scene.annotations) if (a.anchor[0] === op.node) scene.annotations.delete(k);
+    for (const [k, a] of scene.annotations) {
+      if (a.anchor[0] === op.node || a.anchors.some((b) => b[0] === op.node)) scene.annotations.delete(k);
+    }
     for (const [k, i] of scene.incisions) if (i.node === op.node) scene.incisions.delete(k);
   },
   "node.transform"(scene, op) {
@@ -207,6 +225,9 @@ const HANDLERS = {
   },
   "node.color"(scene, op) {
     nodeOf(scene, op.node).color = [...op.color];
+  },
+  "node.lock"(scene, op) {
+    nodeOf(scene, op.node).locked = op.locked;
   },
   "lattice.move"(scene, op) {
     const node = nodeOf(scene, op.node);
@@ -251,24 +272,39 @@ const HANDLERS = {
       throw new OpRejected("exists", `annotation=${op.annotation} already exists`);
     }
     checkPatch(scene, op.anchor[0], op.anchor[1]);
+    /** @type {Anchor[]} */
+    const anchors = (op.anchors ?? []).map((/** @type {Anchor} */ a) => [...a]);
+    for (const a of anchors) checkPatch(scene, a[0], a[1]);
     scene.annotations.set(op.annotation, {
-      anchor: /** @type {[string, number, number, number]} */ ([...op.anchor]),
+      anchor: /** @type {Anchor} */ ([...op.anchor]),
       text: op.text,
       by: op.by,
       created: op.ts,
       edited: op.ts,
+      kind: op.kind ?? "note",
+      anchors,
     });
   },
   "annotation.edit"(scene, op) {
     const ann = scene.annotations.get(op.annotation);
     if (!ann) throw new OpRejected("not_found", `annotation=${op.annotation}`);
     if (op.anchor !== undefined) checkPatch(scene, op.anchor[0], op.anchor[1]);
+    /** @type {Anchor[]} */
+    const anchors = op.anchors !== undefined ? op.anchors.map((/** @type {Anchor} */ a) => [...a]) : ann.anchors;
+    if (op.anchors !== undefined) {
+      if (anchors.length !== ANNOTATION_KINDS[ann.kind]) {
+        throw new OpRejected("out_of_range", `anchors has ${anchors.length} items; a ${ann.kind} has ${ANNOTATION_KINDS[ann.kind]}`);
+      }
+      for (const a of anchors) checkPatch(scene, a[0], a[1]);
+    }
     scene.annotations.set(op.annotation, {
-      anchor: op.anchor !== undefined ? /** @type {[string, number, number, number]} */ ([...op.anchor]) : ann.anchor,
+      anchor: op.anchor !== undefined ? /** @type {Anchor} */ ([...op.anchor]) : ann.anchor,
       text: op.text ?? ann.text,
       by: ann.by,
       created: ann.created,
       edited: op.ts,
+      kind: ann.kind,
+      anchors,
     });
   },
   "annotation.remove"(scene, op) {
@@ -278,11 +314,7 @@ const HANDLERS = {
   },
   "incision.add"(scene, op) {
     if (scene.incisions.has(op.incision)) throw new OpRejected("exists", `incision=${op.incision}`);
-    const node = nodeOf(scene, op.node);
-    const count = /** @type {ModelInfo} */ (scene.models.get(node.model)).n_patches;
-    op.points.forEach((/** @type {number[]} */ p, /** @type {number} */ i) => {
-      if (p[0] >= count) throw new OpRejected("out_of_range", `points[${i}] patch=${p[0]}`);
-    });
+    checkPoints(scene, op.node, op.points);
     scene.incisions.set(op.incision, {
       node: op.node,
       points: op.points.map((/** @type {[number, number, number]} */ p) => [...p]),
@@ -290,6 +322,13 @@ const HANDLERS = {
       by: op.by,
       created: op.ts,
     });
+  },
+  "incision.edit"(scene, op) {
+    const inc = scene.incisions.get(op.incision);
+    if (!inc) throw new OpRejected("not_found", `incision=${op.incision}`);
+    const points = op.points !== undefined ? op.points.map((/** @type {[number, number, number]} */ p) => [...p]) : inc.points;
+    checkPoints(scene, inc.node, points);
+    scene.incisions.set(op.incision, { ...inc, points, closed: op.closed ?? inc.closed });
   },
   "incision.remove"(scene, op) {
     if (!scene.incisions.delete(op.incision)) throw new OpRejected("not_found", `incision=${op.incision}`);
@@ -326,6 +365,18 @@ const HANDLERS = {
     scene.participants.set(op.participant, { ...p, online: false });
   },
 };
+
+/**
+ * @param {Scene} scene
+ * @param {string} id node
+ * @param {number[][]} points [patch, u, v] each
+ */
+function checkPoints(scene, id, points) {
+  const count = /** @type {ModelInfo} */ (scene.models.get(nodeOf(scene, id).model)).n_patches;
+  points.forEach((p, i) => {
+    if (p[0] >= count) throw new OpRejected("out_of_range", `points[${i}] patch=${p[0]}`);
+  });
+}
 
 /**
  * @param {number[]} indices
@@ -444,6 +495,9 @@ const pairs = (map) =>
 /** @param {Segment} s */
 const segment = (s) => [s[0], new F64(s[1]), new F64(s[2]), new F64(s[3])];
 
+/** @param {Anchor} a */
+const anchorWire = (a) => [a[0], a[1], new F64(a[2]), new F64(a[3])];
+
 /**
  * Canonical bytes of the scene (session/scene.py encode_scene, docs/protocol.md section 7):
  * msgpack, keys sorted, every float as float64, so equal scenes give equal bytes everywhere.
@@ -454,11 +508,13 @@ export function encodeScene(scene) {
   const pb = scene.playback;
   const wire = {
     annotations: object(scene.annotations, (a) => ({
-      anchor: [a.anchor[0], a.anchor[1], new F64(a.anchor[2]), new F64(a.anchor[3])],
+      anchor: anchorWire(a.anchor),
       by: a.by,
       created: new F64(a.created),
       edited: new F64(a.edited),
       text: a.text,
+      // Notes keep the keys they had before measurements existed.
+      ...(a.kind === "note" ? {} : { anchors: a.anchors.map(anchorWire), kind: a.kind }),
     })),
     chat: scene.chat.map((m) => ({ by: m.by, text: m.text, ts: new F64(m.ts) })),
     chat_total: scene.chatTotal,
@@ -481,6 +537,7 @@ export function encodeScene(scene) {
       vertex_weights: pairs(n.vertexWeights),
       vertices: pairs(n.vertices),
       visible: n.visible,
+      ...(n.locked ? { locked: true } : {}), // absent when unlocked
     })),
     participants: object(scene.participants, (p) => ({ ...p })),
     playback: {
@@ -533,6 +590,7 @@ export function sceneFromWire(wire) {
         vertices: new Map(n.vertices.map((/** @type {number[]} */ r) => [r[0], r.slice(1, 4)])),
         vertexWeights: new Map(n.vertex_weights.map((/** @type {number[]} */ r) => [r[0], r[1]])),
         edgeWeights: new Map(n.edge_weights.map((/** @type {number[]} */ r) => [r[0], r[1]])),
+        locked: n.locked === true,
       });
     }
     part = "tracks";
@@ -548,7 +606,15 @@ export function sceneFromWire(wire) {
     };
     part = "annotations";
     for (const [k, a] of Object.entries(wire.annotations)) {
-      scene.annotations.set(k, { anchor: /** @type {[string, number, number, number]} */ ([...a.anchor]), text: a.text, by: a.by, created: a.created, edited: a.edited });
+      scene.annotations.set(k, {
+        anchor: /** @type {Anchor} */ ([...a.anchor]),
+        text: a.text,
+        by: a.by,
+        created: a.created,
+        edited: a.edited,
+        kind: a.kind ?? "note",
+        anchors: (a.anchors ?? []).map((/** @type {Anchor} */ b) => [...b]),
+      });
     }
     part = "incisions";
     for (const [k, i] of Object.entries(wire.incisions)) {
