@@ -4,13 +4,17 @@
 
 import { Vector3 } from "three";
 
-import { playbackPosition, sceneHash, trackDuration } from "./scene.js";
-import { matrixFromRows } from "./viewer.js";
+import { VIEWS, resetView, standardView } from "./camera.js";
+import { formatMeasurement, measurementValue } from "./measure.js";
+import { committedRate } from "./panels/playback.js";
+import { pickAt } from "./picking.js";
+import { ANNOTATION_KINDS, playbackPosition, sceneHash, trackDuration } from "./scene.js";
 
 /**
  * @param {import("./conference.js").App} app
  */
 export function makeApi(app) {
+  const IDENTITY = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
   const id = (/** @type {string} */ prefix) => `${prefix}-${Date.now().toString(36)}${Math.random().toString(36).slice(2, 6)}`;
   return {
     /** Plain summary of the connection and the mirrored scene. */
@@ -36,11 +40,18 @@ export function makeApi(app) {
         nodes: s ? Object.fromEntries([...s.nodes].map(([k, n]) => [k, {
           name: n.name, model: n.model, opacity: n.opacity, visible: n.visible, transform: n.transform,
         }])) : {},
-        annotations: s ? [...s.annotations].map(([k, a]) => ({ id: k, anchor: a.anchor, text: a.text, by: a.by })) : [],
-        incisions: s ? [...s.incisions].map(([k, i]) => ({ id: k, node: i.node, points: i.points })) : [],
-        chat: live ? live.chat.map((m) => ({ by: m.by, text: m.text })) : [],
+        locked: s ? [...s.nodes].filter(([, n]) => n.locked).map(([k]) => k) : [],
+        annotations: s ? [...s.annotations].map(([k, a]) => ({ id: k, anchor: a.anchor, text: a.text, by: a.by, kind: a.kind, anchors: a.anchors })) : [],
+        measurements: s ? [...s.annotations].filter(([, a]) => a.kind !== "note").map(([k, a]) => {
+          const m = measurementValue(app, a);
+          return { id: k, kind: a.kind, value: m?.value ?? null, units: m?.units ?? null, label: formatMeasurement(m), text: a.text };
+        }) : [],
+        incisions: s ? [...s.incisions].map(([k, i]) => ({ id: k, node: i.node, points: i.points, closed: i.closed, by: i.by })) : [],
+        chat: live ? live.chat.map((m) => ({ by: m.by, text: m.text, ts: m.ts })) : [],
         participants: live ? Object.fromEntries(live.participants) : {},
-        playback: live && !replay ? { playing: live.playback.current[0], position: playbackPosition(live, t), duration: trackDuration(live) } : null,
+        playback: live && !replay ? {
+          playing: live.playback.current[0], position: playbackPosition(live, t), duration: trackDuration(live), rate: committedRate(app),
+        } : null,
         replay: replay ? replay.describe(live, t) : null,
         pointers: Object.fromEntries(app.eph.pointers),
         drags: Object.fromEntries(app.eph.drags),
@@ -49,7 +60,17 @@ export function makeApi(app) {
           target: app.viewer.orbit.target.toArray(),
           fov: app.viewer.camera.fov,
         },
-        follow: app.state.follow,
+        follow: app.follow.on,
+        leader: app.follow.leader(),
+        following: Object.fromEntries(app.follow.following),
+        editable: app.editable,
+        fatal: app.link.fatal,
+        tool: app.state.tool,
+        selection: app.selection,
+        clickThrough: app.state.clickThrough,
+        pivot: app.viewer.pivot ? { node: app.viewer.pivot.node, local: app.viewer.pivot.local.toArray() } : null,
+        gizmo: app.viewer.selected === null ? null : { node: app.viewer.selected, position: app.viewer.proxy.position.toArray() },
+        history: { undo: app.history.done.map((e) => e.label), redo: app.history.undone.map((e) => e.label) },
       };
     },
     sceneHash: () => (app.scene ? sceneHash(app.scene) : null),
@@ -57,20 +78,142 @@ export function makeApi(app) {
     verifyHash: () => app.verify(),
     serverTime: () => app.conn.serverTime(),
     /** @param {string} node @param {number} opacity */
-    setOpacity: (node, opacity) => app.submit({ type: "node.opacity", node, opacity }),
+    setOpacity: (node, opacity) => app.history.edit({ type: "node.opacity", node, opacity }),
     /** @param {string} node @param {boolean} visible */
-    setVisible: (node, visible) => app.submit({ type: "node.visibility", node, visible }),
+    setVisible: (node, visible) => app.history.edit({ type: "node.visibility", node, visible }),
     /** @param {string} node @param {number[]} transform row-major 4x4 */
-    setTransform: (node, transform) => app.submit({ type: "node.transform", node, transform }),
+    setTransform: (node, transform) => app.history.edit({ type: "node.transform", node, transform }),
+    /** @param {string} node @param {boolean} locked clicks pass through a locked node */
+    setLock: (node, locked) => app.history.edit({ type: "node.lock", node, locked }),
+    /**
+     * Put a model back in the pose it was built in (identity transform); every shown model
+     * when none is named. One op per model, each undoable.
+     * @param {string} [node]
+     */
+    resetModel(node) {
+      const scene = app.scene;
+      const ids = node === undefined ? [...(scene?.nodes.keys() ?? [])] : [node];
+      return Promise.all(ids.map((id) => app.history.edit({ type: "node.transform", node: id, transform: IDENTITY })));
+    },
     /**
      * @param {string} node @param {number} patch @param {number} u @param {number} v
      * @param {string} text
      */
     annotate: (node, patch, u, v, text) =>
-      app.submit({ type: "annotation.add", annotation: id("a"), anchor: [node, patch, u, v], text }),
+      app.history.edit({ type: "annotation.add", annotation: id("a"), anchor: [node, patch, u, v], text }),
+    /**
+     * A measurement: kind "distance" (2 anchors) or "angle" (3, the angle at the second), each
+     * [node, patch, u, v]; `text` an optional label.
+     * @param {"distance" | "angle"} kind @param {[string, number, number, number][]} anchors
+     * @param {string} [text]
+     */
+    measure(kind, anchors, text = "") {
+      const count = /** @type {Record<string, number>} */ (ANNOTATION_KINDS)[kind];
+      if (!count || anchors.length !== count + 1) throw new RangeError(`a ${kind} takes ${count + 1} anchors, not ${anchors.length}`);
+      return app.history.edit({ type: "annotation.add", annotation: id("m"), anchor: anchors[0], text, kind, anchors: anchors.slice(1) });
+    },
+    /**
+     * @param {string} annotation
+     * @param {{text?: string, anchor?: [string, number, number, number], anchors?: [string, number, number, number][]}} change
+     */
+    editAnnotation: (annotation, change) => app.history.edit({ type: "annotation.edit", annotation, ...change }),
+    /** @param {string} annotation */
+    removeAnnotation: (annotation) => app.history.edit({ type: "annotation.remove", annotation }),
     /** @param {string} node @param {number[][]} points [patch, u, v] each @param {boolean} [closed] */
     addIncision: (node, points, closed = false) =>
-      app.submit({ type: "incision.add", incision: id("i"), node, points, closed }),
+      app.history.edit({ type: "incision.add", incision: id("i"), node, points, closed }),
+    /** @param {string} incision @param {{points?: number[][], closed?: boolean}} change */
+    editIncision: (incision, change) => app.history.edit({ type: "incision.edit", incision, ...change }),
+    /** @param {string} incision */
+    removeIncision: (incision) => app.history.edit({ type: "incision.remove", incision }),
+    /** Undo this page's newest edit (a new op); resolves with its seq, or null if none. */
+    undo: () => app.history.undo(),
+    /** Redo the newest undone edit; resolves with its seq, or null if none. */
+    redo: () => app.history.redo(),
+    /**
+     * What a click at page pixel (x, y) would mark: {node, patch, u, v, point (world)} or null.
+     * @param {number} x @param {number} y
+     */
+    pickAt: (x, y) => pickAt(app, x, y),
+    /** @param {number} opacity models fainter than this let clicks through (this page) */
+    setClickThrough(opacity) {
+      if (!(opacity >= 0 && opacity <= 1)) throw new RangeError(`opacity=${opacity} is not in [0, 1]`);
+      app.state.clickThrough = opacity;
+      app.requestRefresh();
+    },
+    /** @param {string} tool orbit, annotate, incise, distance, angle, place, pivot */
+    setTool(tool) {
+      app.state.tool = tool;
+      app.draft = [];
+      app.requestRefresh();
+    },
+    /**
+     * Select a mark (null clears); with `fly`, fly the camera to it (resolves on arrival).
+     * @param {string | null} mark @param {boolean} [fly]
+     */
+    selectMark: (mark, fly = false) => app.selectMark(mark, fly),
+    /**
+     * The gizmo turns `node` about a world point (null, null: about the node's centre).
+     * @param {string | null} node @param {number[] | null} point
+     */
+    setPivot(node, point) {
+      app.viewer.setPivot(node, point);
+      app.requestRefresh();
+    },
+    /** @param {keyof typeof VIEWS} name anterior, posterior, left, right, superior, inferior */
+    view(name) {
+      if (!(name in VIEWS)) throw new RangeError(`view=${name} is not one of ${Object.keys(VIEWS).join(", ")}`);
+      app.follow.userMoved();
+      return standardView(app, name);
+    },
+    resetView() {
+      app.follow.userMoved();
+      resetView(app);
+    },
+    /** @param {boolean} on follow the presenter's camera */
+    setFollow: (on) => app.follow.set(on),
+    /** @param {string} participant @param {string} role */
+    grant: (participant, role) => app.submit({ type: "role.grant", participant, role }),
+    /** @param {string} participant */
+    revoke: (participant) => app.submit({ type: "role.revoke", participant }),
+    /** @param {string} participant */
+    kick: (participant) => app.submit({ type: "participant.kick", participant }),
+    /** Resolves (with the frame count) once a frame drawn after this call is on screen. */
+    redraw() {
+      app.requestRefresh();
+      return new Promise((resolve) => requestAnimationFrame(() => requestAnimationFrame(() => resolve(app.viewer.frames))));
+    },
+    /**
+     * Where an anchor is drawn: client pixels [x, y] of its point on the current tessellation,
+     * or null when its node is not shown.
+     * @param {[string, number, number, number]} anchor
+     */
+    screenPoint(anchor) {
+      const view = app.viewer.nodes.get(anchor[0]);
+      if (!view) return null;
+      app.updateMatrices();
+      app.viewer.scene.updateMatrixWorld();
+      const p = app.viewer.surfacePoint(view, { patch: anchor[1], u: anchor[2], v: anchor[3] }, new Vector3(), 0);
+      p.applyMatrix4(view.group.matrixWorld).project(app.viewer.camera);
+      const box = app.viewer.canvas.getBoundingClientRect();
+      return [box.left + ((p.x + 1) / 2) * box.width, box.top + ((1 - p.y) / 2) * box.height];
+    },
+    /** Labels drawn over the view: {key, text, x, y (client pixels of their anchor), hidden, behind}. */
+    labels() {
+      const box = app.viewer.canvas.getBoundingClientRect();
+      return [...document.querySelectorAll("#labels .label")].map((node) => {
+        const el = /** @type {HTMLElement} */ (node);
+        const m = /translate\(([-\d.]+)px, ([-\d.]+)px\)/.exec(el.style.transform);
+        return {
+          mark: el.dataset.mark ?? null,
+          text: el.textContent,
+          x: m ? box.left + Number(m[1]) : null,
+          y: m ? box.top + Number(m[2]) : null,
+          hidden: el.hidden,
+          behind: el.classList.contains("behind"),
+        };
+      });
+    },
     /** @param {string} text */
     chat: (text) => app.submit({ type: "chat.post", text }),
     /** @param {{loop?: boolean}} [options] */
@@ -140,7 +283,7 @@ export function makeApi(app) {
     drag(node, world, end = false) {
       app.selected = node;
       app.viewer.select(node, "translate");
-      matrixFromRows(world).decompose(app.viewer.proxy.position, app.viewer.proxy.quaternion, app.viewer.proxy.scale);
+      app.viewer.setGizmoWorld(world);
       app.eph.gizmo(end);
     },
     /**
@@ -152,6 +295,9 @@ export function makeApi(app) {
       app.viewer.orbit.target.fromArray(target);
       app.viewer.orbit.update();
     },
-    leave: () => app.conn.close(),
+    leave() {
+      app.leaving = true;
+      app.conn.close();
+    },
   };
 }

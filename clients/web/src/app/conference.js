@@ -4,10 +4,15 @@
 //   surfaces.js   models fetched, rounded and tessellated into the view
 //   detail.js     the level of detail (automatic or set by hand) and its controls
 //   overlays.js   pins, pointers and incision lines on the surfaces
-//   ephemeral.js  the ephemeral lane: pointers, drags, the presenter's camera, follow
+//   ephemeral.js  the ephemeral lane: pointers, drags, the presenter's camera
+//   follow.js     following the presenter's camera
 //   replay.js     a replay session's recording, shown at the shared transport's position
 //   panels.js     the side panel's sections (panels/*.js)
-//   input.js      the canvas: clicks that pin or draw, the pointer others see
+//   input.js      the canvas: clicks that pin, draw or measure, the pointer others see
+//   picking.js    what a click may land on (visible, opaque enough, not locked)
+//   history.js    undo and redo of this page's edits
+//   states.js     the connection as the user sees it; links that cannot join
+//   identity.js   who the page joins as (the guest's name and key)
 //   api.js        window.latticeApp
 //
 // The parts reach each other through this object; none of them opens a connection of its own.
@@ -15,14 +20,22 @@
 import { makeApi } from "./api.js";
 import { Connection } from "./connection.js";
 import { Detail } from "./detail.js";
+import { flyTo } from "./camera.js";
 import { Ephemeral } from "./ephemeral.js";
 import { userMessage } from "./errors.js";
+import { Follow } from "./follow.js";
+import { History } from "./history.js";
+import { askName, guestKey, readClaims } from "./identity.js";
 import { wireCanvas } from "./input.js";
+import { anchorWorld } from "./measure.js";
 import { Overlays } from "./overlays.js";
 import { Panels } from "./panels.js";
+import { Permissions } from "./permissions.js";
+import { CLICK_THROUGH } from "./picking.js";
 import { Replay } from "./replay.js";
 import { nodeMatrix, playbackPosition, sceneHash, segmentAt, trackDuration } from "./scene.js";
 import { Surfaces } from "./surfaces.js";
+import { LinkState } from "./states.js";
 import { $, throttle, toast } from "./ui.js";
 import { Viewer, matrixFromRows } from "./viewer.js";
 
@@ -35,12 +48,28 @@ import { Viewer, matrixFromRows } from "./viewer.js";
 const VERIFY_EVERY_MS = 20_000;
 
 export class App {
+  /** @type {Permissions} */
+  #permissions = new Permissions();
+  /** @type {object | null} the welcome #permissions come from */
+  #permissionsOf = null;
+
   constructor() {
     const params = new URLSearchParams(location.hash.slice(1));
     this.token = params.get("token") ?? new URLSearchParams(location.search).get("token") ?? "";
     /** One object for every adjustable setting. */
-    this.state = { n: 4, auto: true, tool: "orbit", follow: false, gizmo: /** @type {string | null} */ (null) };
+    this.state = {
+      n: 4,
+      auto: true,
+      tool: "orbit",
+      gizmo: /** @type {string | null} */ (null),
+      /** Models fainter than this let clicks through (picking.js). */
+      clickThrough: CLICK_THROUGH,
+    };
     this.status = "connecting";
+    /** Set by leave(): the page closed its connection itself. */
+    this.leaving = false;
+    /** @type {string | null} the selected mark (annotation or incision id) */
+    this.selection = null;
     /** @type {string | null} node the gizmo edits */
     this.selected = null;
     /** @type {Anchor[]} points of the incision being drawn */
@@ -53,13 +82,30 @@ export class App {
     this.detail = new Detail(this);
     this.overlays = new Overlays(this);
     this.eph = new Ephemeral(this);
+    this.follow = new Follow(this);
+    this.history = new History(this);
+    this.link = new LinkState(this);
     const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+    // A link without a name lets the guest name themselves (asked before joining); a reusable
+    // one makes each tab a participant of its own (identity.js).
+    const claims = readClaims(this.token);
+    /** @type {Record<string, string>} */
+    const hello = {};
+    if (claims?.reusable) hello.guest = guestKey(this.token);
+    const named = !claims || claims.name !== "";
     this.conn = new Connection(`${scheme}//${location.host}/ws`, this.token, {
       scene: (scene, changed) => this.onScene(scene, changed),
       eph: (frame) => this.eph.receive(frame),
       status: (status, detail) => this.onStatus(status, detail),
-      error: (code, message) => toast(userMessage({ code, message })),
-    });
+      error: (code, message) => this.link.error(code, message),
+    }, { hello, start: named && this.token !== "" });
+    if (!this.token) queueMicrotask(() => this.link.end("no_link"));
+    else if (!named) {
+      askName(/** @type {import("./identity.js").LinkClaims} */ (claims)).then((name) => {
+        hello.name = name;
+        this.conn.open();
+      });
+    }
     // After the socket, so that its handshake (a round trip or two to a remote server, and the
     // welcome the server then sends) overlaps the WebGL set-up (100-200 ms under software GL).
     // No socket event reaches the page before this constructor returns.
@@ -73,8 +119,11 @@ export class App {
         this.panels.update();
       }
       this.updateMatrices();
+      this.overlays.frame();
     };
     this.viewer.onCamera = throttle(100, () => this.eph.sendCamera());
+    // The user turning the view by hand stops following (follow.js).
+    this.viewer.orbit.addEventListener("start", () => this.follow.userMoved());
     this.viewer.onDrag = () => this.eph.gizmo(false);
     this.viewer.onDragEnd = () => this.eph.gizmo(true);
     this.api = makeApi(this);
@@ -104,6 +153,49 @@ export class App {
     return this.conn.welcome?.participant ?? null;
   }
 
+  /** What each role may do: the latest welcome's table (nothing before the first). */
+  get permissions() {
+    const welcome = this.conn.welcome;
+    if (welcome && welcome !== this.#permissionsOf) {
+      this.#permissions = new Permissions(welcome.permissions);
+      this.#permissionsOf = welcome;
+    }
+    return this.#permissions;
+  }
+
+  /** Whether edits can be sent now: live, synced with the server, and the link still valid. */
+  get editable() {
+    return this.status === "live" && this.conn.synced && this.link.fatal === null;
+  }
+
+  /**
+   * Select a mark (annotation or incision id; null clears) and, with `fly`, fly the camera to
+   * it. Resolves when the camera has arrived.
+   * @param {string | null} id
+   * @param {boolean} [fly]
+   */
+  async selectMark(id, fly = false) {
+    this.selection = id;
+    this.requestRefresh();
+    if (!fly || id === null) return;
+    const scene = this.shown;
+    const annotation = scene?.annotations.get(id);
+    const incision = scene?.incisions.get(id);
+    /** @type {[string, number, number, number][]} */
+    const anchors = annotation
+      ? [annotation.anchor, ...annotation.anchors]
+      : incision ? incision.points.map((p) => [incision.node, p[0], p[1], p[2]]) : [];
+    const points = anchors.map((a) => anchorWorld(this, a)).filter((p) => p !== null);
+    if (!points.length) return;
+    const centre = points.reduce((sum, p) => sum.add(p), points[0].clone().multiplyScalar(0)).multiplyScalar(1 / points.length);
+    const spread = Math.max(...points.map((p) => p.distanceTo(centre)));
+    const view = this.viewer.nodes.get(anchors[0][0]);
+    // Close enough to see the mark and what is around it: a third of the model, or the mark.
+    const distance = Math.max(3 * spread, 0.35 * (view?.diagonal ?? 100));
+    this.follow.userMoved();
+    await flyTo(this, centre, distance);
+  }
+
   /** `Authorization` header of the page's HTTP requests. */
   get auth() {
     return { headers: { Authorization: `Bearer ${this.token}` } };
@@ -127,6 +219,9 @@ export class App {
    */
   onScene(scene, changed) {
     for (const record of changed ?? []) this.eph.committed(record);
+    if (this.selection && !scene.annotations.has(this.selection) && !scene.incisions.has(this.selection)) this.selection = null;
+    this.follow.update();
+    this.link.badge(); // synced now, perhaps
     if (!this.replay) this.surfaces.show(scene);
     this.refreshAll();
   }
@@ -135,7 +230,7 @@ export class App {
    * other (a replay jump rebuilds several) cost one refresh, not one each. */
   requestRefresh() {
     this.stale = true;
-    this.viewer.render();
+    this.viewer?.render(); // (none yet while the constructor opens the connection)
   }
 
   refreshAll() {
@@ -226,20 +321,10 @@ export class App {
    * @param {string} detail
    */
   onStatus(status, detail) {
-    this.status = status;
-    const badge = $("status");
-    badge.dataset.state = status;
-    badge.textContent = detail ? `${status} ${detail}` : status;
-    if (status === "closed" && detail) toast(userMessage(closeCode(detail)));
-    if (status === "live") this.loadSession();
+    this.link.status(status, detail);
+    if (status === "live") {
+      this.follow.joined();
+      this.loadSession();
+    }
   }
-}
-
-/**
- * The error code of a final close ("4003: kicked" -> forbidden...).
- * @param {string} detail
- */
-function closeCode(detail) {
-  const code = Number.parseInt(detail, 10);
-  return { 4001: "bad_token", 4003: "kicked", 4004: "no_session" }[code] ?? detail;
 }

@@ -41,11 +41,15 @@ export class Connection {
    * @param {string} url ws:// or wss:// URL of /ws
    * @param {string} token
    * @param {Listener} listener
+   * @param {{hello?: Record<string, string>, start?: boolean}} [options] `hello`: further
+   *   fields of every hello (`name`, `guest`: docs/protocol.md section 3.1); `start: false`
+   *   waits for open() (the page first asks the guest's name)
    */
-  constructor(url, token, listener) {
+  constructor(url, token, listener, options = {}) {
     this.url = url;
     this.token = token;
     this.listener = listener;
+    this.hello = options.hello ?? {};
     this.client = `web-${Math.random().toString(36).slice(2, 10)}`;
     /** @type {Scene | null} */
     this.scene = null;
@@ -65,7 +69,7 @@ export class Connection {
     this.ws = null;
     /** @type {ReturnType<typeof setTimeout> | undefined} */
     this.timer = undefined;
-    this.open();
+    if (options.start !== false) this.open();
   }
 
   /** Server time now (s), from the best clock-sync sample. */
@@ -85,7 +89,7 @@ export class Connection {
     this.ws = ws;
     ws.onopen = () => {
       const resume = this.scene ? [this.epoch, this.seq] : null;
-      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume });
+      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume, ...this.hello });
     };
     ws.onmessage = (event) => {
       if (!(event.data instanceof ArrayBuffer)) return;

@@ -76,6 +76,7 @@ export class Detail {
   apply(n) {
     this.app.state.n = n;
     $("lod").value = String(n);
+    $("lod-value").textContent = String(n);
     this.app.viewer.setTessellation(n);
     this.app.overlays.update();
     this.showTriangles();

@@ -1,10 +1,8 @@
 // The ephemeral lane (docs/protocol.md): others' pointers and gizmo drags shown as they come,
-// the presenter's camera followed on request, and this page's own camera and drags streamed.
-// Nothing here is durable; a drag ends in one node.transform op.
+// cameras and follow frames handed to follow.js, and this page's own camera and drags
+// streamed. Nothing here is durable; a drag ends in one node.transform op.
 
-import { mayStage } from "./permissions.js";
 import { matmul, nodeMatrix, playbackPosition, sortedEntries, trackPose } from "./scene.js";
-import { $ } from "./ui.js";
 import { matrixFromRows, rowsFromMatrix } from "./viewer.js";
 
 /**
@@ -25,7 +23,6 @@ export class Ephemeral {
     this.drags = new Map();
     /** @type {{node: string, transform: number[]} | null} this page's drag, until its op lands */
     this.localDrag = null;
-    this.applyingCamera = false;
   }
 
   /** Node transforms that drags override now (others' and this page's), by node. */
@@ -50,7 +47,6 @@ export class Ephemeral {
   /** @param {any} f an ephemeral frame from the server */
   receive(f) {
     const app = this.app;
-    const role = app.scene?.participants.get(f.by)?.role ?? "";
     if (f.kind === "pointer") {
       if (f.anchor) this.pointers.set(f.by, f.anchor);
       else this.pointers.delete(f.by);
@@ -60,27 +56,15 @@ export class Ephemeral {
       else this.drags.set(`${f.by}|${f.node}`, f.transform);
       app.updateMatrices();
       app.viewer.render();
-    } else if (f.kind === "follow" && mayStage(role)) {
-      app.state.follow = f.on;
-      $("follow").checked = f.on;
-    } else if (f.kind === "camera" && app.state.follow && mayStage(role)) {
-      const cam = app.viewer.camera;
-      this.applyingCamera = true;
-      cam.position.fromArray(f.eye);
-      cam.up.fromArray(f.up);
-      cam.fov = f.fov;
-      cam.updateProjectionMatrix();
-      app.viewer.orbit.target.fromArray(f.target);
-      app.viewer.orbit.update();
-      this.applyingCamera = false;
-      app.viewer.render();
+    } else if (f.kind === "camera" || f.kind === "follow" || f.kind === "following") {
+      app.follow.receive(f);
     }
   }
 
-  /** Stream this page's camera (presenters and hosts), unless it is following someone's. */
+  /** Stream this page's camera when it leads the view (follow.js). */
   sendCamera() {
     const app = this.app;
-    if (this.applyingCamera || !mayStage(app.role)) return;
+    if (!app.follow.leads || !app.permissions.maySend(app.role, "camera")) return;
     const cam = app.viewer.camera;
     app.conn.ephemeral({
       kind: "camera",
@@ -101,8 +85,7 @@ export class Ephemeral {
     const id = app.viewer.selected;
     const scene = app.shown;
     if (!id || !scene?.nodes.has(id)) return;
-    app.viewer.proxy.updateMatrix();
-    const transform = this.localTransform(id, rowsFromMatrix(app.viewer.proxy.matrix));
+    const transform = this.localTransform(id, app.viewer.gizmoWorld());
     this.localDrag = { node: id, transform };
     app.updateMatrices();
     if (!end) {

@@ -5,6 +5,8 @@ const MESSAGES = {
   forbidden: "Your role does not allow this change.",
   kicked: "A host removed you from this session.",
   bad_token: "This join link is not valid. Ask the host for a new one.",
+  no_link: "This page needs a join link (…/join#token=…). Ask the host for one.",
+  protocol: "This page and the server do not understand each other. Reload the page.",
   forged: "This join link is not valid. Ask the host for a new one.",
   expired: "This join link has expired. Ask the host for a new one.",
   no_session: "This session does not exist (any more).",
@@ -12,6 +14,7 @@ const MESSAGES = {
   rate_limited: "Too many changes at once; some were dropped.",
   not_found: "That item is no longer in the scene.",
   closed: "The connection is closed.",
+  disconnected: "Not connected: your change was not sent.",
   busy: "Too many changes are waiting for the server.",
   model: "A model could not be loaded.",
 };

@@ -7,6 +7,7 @@ import { createLatticeMesh } from "../lattice/mesh.js";
 import { buildStencil } from "../lattice/rounding.js";
 import { LatticeSurface } from "../lattice/surface.js";
 import { userMessage } from "./errors.js";
+import { DEFAULT_UNITS, modelUnits } from "./measure.js";
 import { toast } from "./ui.js";
 
 /**
@@ -36,6 +37,8 @@ export class Surfaces {
     this.entries = new Map();
     /** @type {Map<string, RoundingStencil>} model|weights -> stencil */
     this.stencils = new Map();
+    /** @type {Map<string, string>} model -> its length unit, once decoded */
+    this.units = new Map();
     this.builds = 0;
   }
 
@@ -60,6 +63,15 @@ export class Surfaces {
     for (const id of scene.nodes.keys()) this.ensure(id);
   }
 
+  /**
+   * The length unit of a shown node's model (millimetres until its model is decoded).
+   * @param {string} node
+   */
+  unitsOf(node) {
+    const model = this.app.shown?.nodes.get(node)?.model;
+    return (model && this.units.get(model)) || DEFAULT_UNITS;
+  }
+
   /** @param {string} sha */
   load(sha) {
     let model = this.models.get(sha);
@@ -71,7 +83,9 @@ export class Surfaces {
           return r.arrayBuffer();
         }))
         .then((buffer) => {
-          const base = createLatticeMesh(decodeLattice(new Uint8Array(buffer)));
+          const decoded = decodeLattice(new Uint8Array(buffer));
+          this.units.set(sha, modelUnits(decoded));
+          const base = createLatticeMesh(decoded);
           return { base, stencil: buildStencil(base) };
         });
       model.catch(() => this.models.delete(sha)); // retry on the next scene change
@@ -126,7 +140,7 @@ export class Surfaces {
         fresh.surface = new LatticeSurface(mesh, custom ? this.stencil(node.model, weights, mesh) : model.stencil);
         fresh.vertices = keyOf(current.vertices);
         app.viewer.addNode(id, fresh.surface);
-        if (!app.viewer.framed && !app.state.follow) {
+        if (!app.viewer.framed) { // unless a presenter's camera was taken (follow.js)
           app.updateMatrices();
           app.viewer.frameAll();
         }

@@ -40,14 +40,24 @@ export function toast(message) {
 }
 
 /**
- * Enable or disable the controls a role may use (class "edit": content edits, "stage":
- * playback and staging).
- * @param {boolean} edit
- * @param {boolean} stage
+ * Enable the controls whose op (attribute data-op) `may` allows, disable the others.
+ * @param {(op: string, control: HTMLElement) => boolean} may
  */
-export function enableControls(edit, stage) {
-  for (const node of document.querySelectorAll(".edit")) /** @type {HTMLInputElement} */ (node).disabled = !edit;
-  for (const node of document.querySelectorAll(".stage")) /** @type {HTMLInputElement} */ (node).disabled = !stage;
+export function enableControls(may) {
+  for (const node of document.querySelectorAll("[data-op]")) {
+    const control = /** @type {HTMLInputElement} */ (node);
+    control.disabled = !may(/** @type {string} */ (control.dataset.op), control);
+  }
+}
+
+/**
+ * A server time (s) as the local wall-clock time HH:MM.
+ * @param {number} serverSeconds
+ * @param {number} offset server - local clock (s)
+ */
+export function wallClock(serverSeconds, offset) {
+  const d = new Date((serverSeconds - offset) * 1000);
+  return `${String(d.getHours()).padStart(2, "0")}:${String(d.getMinutes()).padStart(2, "0")}`;
 }
 
 /**

@@ -83,6 +83,10 @@ export class Viewer {
     this.scene.add(this.proxy, this.gizmo.getHelper());
     /** @type {Map<string, NodeView>} */
     this.nodes = new Map();
+    /** @type {{node: string, local: THREE.Vector3} | null} a picked pivot (setPivot) */
+    this.pivot = null;
+    /** @type {string | null} node the gizmo is on */
+    this.selected = null;
     this.n = 4;
     this.pending = false;
     this.animate = false;
@@ -102,9 +106,6 @@ export class Viewer {
     this.softwareRendering = /swiftshader|llvmpipe|software/i.test(
       String(gl.getParameter(debug ? debug.UNMASKED_RENDERER_WEBGL : gl.RENDERER)),
     );
-    this.pinGeometry = new THREE.SphereGeometry(1, 12, 8);
-    /** @type {Map<string, THREE.Material>} */
-    this.overlayMaterials = new Map();
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
   }
@@ -177,27 +178,11 @@ export class Viewer {
 
   /** @param {NodeView} view */
   clearOverlays(view) {
-    // Overlay materials are shared (see overlayMaterial) and kept; line geometries are not.
+    // Overlay materials are shared and kept (marks3d.js); geometries are not, unless marked.
     for (const child of [...view.overlays.children]) {
-      if (child instanceof THREE.Line) child.geometry.dispose();
+      if (!child.userData.sharedGeometry) /** @type {any} */ (child).geometry?.dispose();
       view.overlays.remove(child);
     }
-  }
-
-  /**
-   * One material per overlay kind and colour, kept for the page's lifetime (a handful): a
-   * material disposed and made again recompiles its shader program on every overlay update.
-   * @param {"pin" | "line"} kind
-   * @param {number} color
-   */
-  overlayMaterial(kind, color) {
-    const key = `${kind}:${color}`;
-    let material = this.overlayMaterials.get(key);
-    if (!material) {
-      material = kind === "pin" ? new THREE.MeshBasicMaterial({ color }) : new THREE.LineBasicMaterial({ color });
-      this.overlayMaterials.set(key, material);
-    }
-    return material;
   }
 
   /**
@@ -293,8 +278,9 @@ export class Viewer {
    * @param {SurfacePoint} at
    * @param {THREE.Vector3} out
    * @param {number} [lift] offset along the normal, relative to the diagonal
+   * @param {THREE.Vector3} [normal] receives the unit normal there (node frame)
    */
-  surfacePoint(view, at, out, lift = 2e-3) {
+  surfacePoint(view, at, out, lift = 2e-3, normal = _v) {
     const n = this.n;
     const plan = view.surface.plan(n);
     const pos = /** @type {Float32Array} */ (view.mesh.geometry.getAttribute("position").array);
@@ -308,34 +294,36 @@ export class Viewer {
     const f = plan.splitFaces;
     const w = a >= b ? [1 - a, a - b, b] : [1 - b, a, b - a];
     out.set(0, 0, 0);
-    _v.set(0, 0, 0);
+    normal.set(0, 0, 0);
     for (let k = 0; k < 3; k++) {
       const r = 3 * f[t + k];
       out.x += w[k] * pos[r];
       out.y += w[k] * pos[r + 1];
       out.z += w[k] * pos[r + 2];
-      _v.x += w[k] * nor[r];
-      _v.y += w[k] * nor[r + 1];
-      _v.z += w[k] * nor[r + 2];
+      normal.x += w[k] * nor[r];
+      normal.y += w[k] * nor[r + 1];
+      normal.z += w[k] * nor[r + 2];
     }
     // Lift overlays a hair off the surface so they are not hidden in it.
-    return out.addScaledVector(_v.normalize(), lift * view.diagonal);
+    return out.addScaledVector(normal.normalize(), lift * view.diagonal);
   }
 
   /**
    * The surface point under a canvas position: ray pick on the triangles, refined by
-   * projection onto the exact surface.
+   * projection onto the exact surface. The ray passes through the nodes `pickable` refuses.
    * @param {number} x client pixels
    * @param {number} y
-   * @returns {{node: string, patch: number, u: number, v: number, distance: number} | null}
-   *   distance: from the ray hit to the surface, relative to the model's diagonal
+   * @param {(id: string) => boolean} [pickable] default: every visible node
+   * @returns {{node: string, patch: number, u: number, v: number, distance: number, point: number[]} | null}
+   *   distance: from the ray hit to the surface, relative to the model's diagonal; point: the
+   *   hit in world coordinates
    */
-  pick(x, y) {
+  pick(x, y, pickable = () => true) {
     const rect = this.canvas.getBoundingClientRect();
     _ndc.set(((x - rect.left) / rect.width) * 2 - 1, -((y - rect.top) / rect.height) * 2 + 1);
     const ray = _ray;
     ray.setFromCamera(_ndc, this.camera);
-    const meshes = [...this.nodes.values()].filter((view) => view.group.visible).map((view) => view.mesh);
+    const meshes = [...this.nodes.values()].filter((view) => view.group.visible && pickable(view.id)).map((view) => view.mesh);
     const hit = ray.intersectObjects(meshes, false)[0];
     if (!hit) return null;
     const view = /** @type {NodeView} */ (this.nodes.get(hit.object.userData.node));
@@ -347,30 +335,8 @@ export class Viewer {
       u: found.u[0],
       v: found.v[0],
       distance: found.distance[0] / view.diagonal,
+      point: hit.point.toArray(),
     };
-  }
-
-  /**
-   * Replace a node's overlays: pins at annotation anchors, incision polylines, pointers.
-   * @param {NodeView} view
-   * @param {{at: SurfacePoint, color: number, scale?: number}[]} pins
-   * @param {{points: SurfacePoint[], closed: boolean}[]} lines
-   */
-  setOverlays(view, pins, lines) {
-    this.clearOverlays(view);
-    for (const pin of pins) {
-      const mesh = new THREE.Mesh(this.pinGeometry, this.overlayMaterial("pin", pin.color));
-      this.surfacePoint(view, pin.at, mesh.position);
-      mesh.scale.setScalar((pin.scale ?? 0.012) * view.diagonal);
-      view.overlays.add(mesh);
-    }
-    for (const line of lines) {
-      const points = line.points.map((at) => this.surfacePoint(view, at, new THREE.Vector3()));
-      const geometry = new THREE.BufferGeometry().setFromPoints(points);
-      const material = this.overlayMaterial("line", 0xff3b30);
-      view.overlays.add(line.closed ? new THREE.LineLoop(geometry, material) : new THREE.Line(geometry, material));
-    }
-    this.render();
   }
 
   /**
@@ -386,10 +352,62 @@ export class Viewer {
       this.render();
       return;
     }
-    view.group.matrixWorld.decompose(this.proxy.position, this.proxy.quaternion, this.proxy.scale);
+    // The gizmo sits at the pivot: the node's centre, or the point picked for it (setPivot).
+    const pivot = this.pivotOf(view);
+    _m.copy(view.group.matrixWorld).multiply(new THREE.Matrix4().makeTranslation(pivot));
+    _m.decompose(this.proxy.position, this.proxy.quaternion, this.proxy.scale);
     this.gizmo.setMode(mode);
     this.gizmo.attach(this.proxy);
     this.render();
+  }
+
+  /**
+   * The point the gizmo moves and turns a node about, in the node's frame: the one set with
+   * setPivot for this node, else the centre of its bounding box.
+   * @param {NodeView} view
+   */
+  pivotOf(view) {
+    if (this.pivot && this.pivot.node === view.id) return this.pivot.local.clone();
+    const geometry = view.mesh.geometry;
+    if (!geometry.boundingBox) geometry.computeBoundingBox();
+    return /** @type {THREE.Box3} */ (geometry.boundingBox).getCenter(new THREE.Vector3());
+  }
+
+  /**
+   * Turn about a picked point of a node (world coordinates) instead of its centre; null: the
+   * centre again.
+   * @param {string | null} node
+   * @param {number[] | null} world
+   */
+  setPivot(node, world) {
+    const view = node === null ? undefined : this.nodes.get(node);
+    this.pivot = view && world
+      ? { node: view.id, local: new THREE.Vector3().fromArray(world).applyMatrix4(_m.copy(view.group.matrixWorld).invert()) }
+      : null;
+    if (this.selected !== null) this.select(this.selected, /** @type {any} */ (this.gizmo.mode));
+  }
+
+  /**
+   * The selected node's world matrix that puts its pivot where the gizmo is now (row-major).
+   * @returns {number[]}
+   */
+  gizmoWorld() {
+    const view = this.selected === null ? undefined : this.nodes.get(this.selected);
+    this.proxy.updateMatrix();
+    const m = this.proxy.matrix.clone();
+    if (view) m.multiply(new THREE.Matrix4().makeTranslation(this.pivotOf(view).negate()));
+    return rowsFromMatrix(m);
+  }
+
+  /**
+   * Put the gizmo where it must be for the selected node's world matrix to be `world`.
+   * @param {number[]} world row-major
+   */
+  setGizmoWorld(world) {
+    const view = this.selected === null ? undefined : this.nodes.get(this.selected);
+    const m = matrixFromRows(world);
+    if (view) m.multiply(new THREE.Matrix4().makeTranslation(this.pivotOf(view)));
+    m.decompose(this.proxy.position, this.proxy.quaternion, this.proxy.scale);
   }
 
   /** Frame the camera on everything shown, once, when the first model arrives. */

@@ -1,7 +1,7 @@
-// Chat: the live session's messages (also in a replay session: the audience talks while it
-// watches) and the field to post one.
+// Chat: the live session's messages with their time (also in a replay session: the audience
+// talks while it watches) and the field to post one.
 
-import { $, el, fill } from "../ui.js";
+import { $, el, fill, wallClock } from "../ui.js";
 
 /** @type {import("../panels.js").PanelFactory} */
 export function chatPanel(app) {
@@ -13,8 +13,12 @@ export function chatPanel(app) {
   return {
     update() {
       const chat = $("chat");
-      fill(chat, /** @type {import("../scene.js").Scene} */ (app.scene).chat.map((m) =>
-        el("li", {}, el("b", {}, app.panels.nameOf(m.by)), `: ${m.text}`)));
+      const offset = app.conn.offset;
+      fill(chat, /** @type {import("../scene.js").Scene} */ (app.scene).chat.map((m) => {
+        const time = el("time", {}, wallClock(m.ts, offset));
+        time.dateTime = new Date((m.ts - offset) * 1000).toISOString();
+        return el("li", {}, time, el("b", {}, app.panels.nameOf(m.by)), `: ${m.text}`);
+      }));
       chat.scrollTop = chat.scrollHeight;
     },
   };

@@ -1,12 +1,18 @@
-// Marks: the canvas tool (look, pin, incision), the pin text, finishing a drawn incision, and
-// the list of annotations.
+// Marks: the canvas tool (look, pin, incision, distance, angle, move pin, pivot), the text of
+// the next pin, finishing a drawn incision, and the list of every mark: a click on one selects
+// it and flies the camera to it; Edit changes a pin's or a measurement's text, or an incision's
+// line (closed or open, or the line drawn since); Delete removes it. Who may change a mark is
+// the welcome's permission table (editors only their own).
 
+import { formatMeasurement, measurementValue } from "../measure.js";
 import { $, el, fill } from "../ui.js";
+
+/** @typedef {import("../conference.js").App} App */
 
 /** @type {import("../panels.js").PanelFactory} */
 export function marksPanel(app) {
   for (const radio of document.querySelectorAll('input[name="tool"]')) {
-    radio.addEventListener("change", (e) => (app.state.tool = /** @type {HTMLInputElement} */ (e.target).value));
+    radio.addEventListener("change", (e) => app.api.setTool(/** @type {HTMLInputElement} */ (e.target).value));
   }
   $("incise-done").onclick = () => {
     const draft = app.draft;
@@ -15,14 +21,123 @@ export function marksPanel(app) {
     if (draft.length < 2) return;
     app.api.addIncision(draft[0].node, draft.map((p) => [p.patch, p.u, p.v])).catch(() => {});
   };
-  return {
-    update() {
-      const scene = /** @type {import("../scene.js").Scene} */ (app.shown ?? app.scene);
-      fill($("annotations"), [...scene.annotations.values()].map((a) =>
-        el("li", {}, a.text, el("span", { className: "muted" }, ` (${app.panels.nameOf(a.by)})`))));
-    },
+  /** @type {string | null} the mark being edited in the list */
+  let editing = null;
+  /** @type {string | null} its text as typed so far (the list is redrawn as the scene moves) */
+  let typed = null;
+  const update = () => {
+    const scene = /** @type {import("../scene.js").Scene} */ (app.shown ?? app.scene);
+    for (const radio of document.querySelectorAll('input[name="tool"]')) {
+      const input = /** @type {HTMLInputElement} */ (radio);
+      input.checked = input.value === app.state.tool;
+    }
+    const may = (/** @type {string} */ type, /** @type {string} */ author) =>
+      app.editable && !app.replay && app.permissions.mayChange(app.role, type, { author, me: app.me });
+    const items = [];
+    for (const [id, a] of scene.annotations) {
+      const what = a.kind === "note" ? a.text : `${a.kind} ${formatMeasurement(measurementValue(app, a))}${a.text ? ` ${a.text}` : ""}`;
+      items.push(item(app, id, what, a.by, {
+        edit: may("annotation.edit", a.by) ? () => ((editing = id), (typed = null), update()) : null,
+        remove: may("annotation.remove", a.by) ? () => app.api.removeAnnotation(id) : null,
+        editor: editing === id ? textEditor(typed ?? a.text, (text) => (typed = text), (text) => {
+          editing = null;
+          typed = null;
+          if (text !== null && text !== a.text) app.api.editAnnotation(id, { text }).catch(() => {});
+          update();
+        }) : null,
+      }));
+    }
+    for (const [id, inc] of scene.incisions) {
+      const drawn = app.draft.length >= 2 && app.draft[0].node === inc.node;
+      items.push(item(app, id, `incision, ${inc.points.length} points${inc.closed ? ", closed" : ""}`, inc.by, {
+        edit: may("incision.edit", inc.by) ? () => ((editing = id), update()) : null,
+        remove: may("incision.remove", inc.by) ? () => app.api.removeIncision(id) : null,
+        editor: editing === id ? incisionEditor(inc.closed, drawn, (change) => {
+          editing = null;
+          if (change === "close") app.api.editIncision(id, { closed: !inc.closed }).catch(() => {});
+          if (change === "redraw") {
+            const points = app.draft.map((p) => [p.patch, p.u, p.v]);
+            app.draft = [];
+            app.api.editIncision(id, { points }).catch(() => {});
+          }
+          update();
+        }) : null,
+      }));
+    }
+    fill($("annotations"), items);
   };
+  return { update };
 }
 
-/** The text of the next pin (the Marks section's field). */
-export const pinText = () => $("note").value.trim() || "Note";
+/**
+ * One mark in the list: its text (a button: select and fly to it), its author, Edit, Delete.
+ * @param {App} app
+ * @param {string} id
+ * @param {string} text
+ * @param {string} by
+ * @param {{edit: (() => void) | null, remove: (() => Promise<number>) | null, editor: HTMLElement | null}} actions
+ */
+function item(app, id, text, by, actions) {
+  const go = el("button", { type: "button", className: "mark", textContent: text || "(no text)" });
+  go.dataset.mark = id;
+  go.onclick = () => app.selectMark(id, true);
+  const row = el("div", { className: "row" }, go, el("span", { className: "muted" }, `(${app.panels.nameOf(by)})`));
+  if (actions.edit) {
+    const edit = el("button", { type: "button", textContent: "Edit" });
+    edit.setAttribute("aria-label", `Edit ${text || id}`);
+    edit.onclick = actions.edit;
+    row.append(edit);
+  }
+  if (actions.remove) {
+    const remove = actions.remove;
+    const del = el("button", { type: "button", textContent: "Delete" });
+    del.setAttribute("aria-label", `Delete ${text || id}`);
+    del.onclick = () => remove().catch(() => {});
+    row.append(del);
+  }
+  const li = el("li", { className: app.selection === id ? "selected" : "" }, row);
+  if (actions.editor) li.append(actions.editor);
+  return li;
+}
+
+/**
+ * A text field to change a mark's text: Enter (or Save) commits, Escape cancels.
+ * @param {string} text
+ * @param {(text: string) => void} typing
+ * @param {(text: string | null) => void} done
+ */
+function textEditor(text, typing, done) {
+  const field = el("input", { type: "text", value: text, maxLength: 2000 });
+  field.setAttribute("aria-label", "New text");
+  field.oninput = () => typing(field.value);
+  const save = el("button", { type: "button", textContent: "Save" });
+  save.onclick = () => done(field.value);
+  field.onkeydown = (/** @type {KeyboardEvent} */ e) => {
+    if (e.key === "Enter") done(field.value);
+    if (e.key === "Escape") done(null);
+  };
+  queueMicrotask(() => field.focus());
+  return el("div", { className: "row" }, field, save);
+}
+
+/**
+ * What to change about an incision: open or close its loop, or take the line drawn since.
+ * @param {boolean} closed
+ * @param {boolean} drawn a line of two points or more is being drawn on its model
+ * @param {(change: "close" | "redraw" | null) => void} done
+ */
+function incisionEditor(closed, drawn, done) {
+  const close = el("button", { type: "button", textContent: closed ? "Open the loop" : "Close the loop" });
+  close.onclick = () => done("close");
+  const redraw = el("button", { type: "button", textContent: "Use the line drawn", disabled: !drawn });
+  redraw.onclick = () => done("redraw");
+  const cancel = el("button", { type: "button", textContent: "Cancel" });
+  cancel.onclick = () => done(null);
+  return el("div", { className: "row" }, close, redraw, cancel);
+}
+
+/**
+ * The text of the next pin or measurement (the Marks section's field).
+ * @param {string} [fallback]
+ */
+export const pinText = (fallback = "Note") => $("note").value.trim() || fallback;
