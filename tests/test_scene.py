@@ -322,7 +322,7 @@ REJECTIONS = [
         },
         "bad_value",
         "kind='volume' is not one of note, distance, angle",
-    ),  # fmt: skip
+    ),
     (
         "measure-anchor-count",
         {
@@ -335,7 +335,7 @@ REJECTIONS = [
         },
         "out_of_range",
         "anchors has 1 items; expected 2..2",
-    ),  # fmt: skip
+    ),
     (
         "measure-no-anchors",
         {
@@ -347,7 +347,7 @@ REJECTIONS = [
         },
         "missing_field",
         "needs field 'anchors'",
-    ),  # fmt: skip
+    ),
     (
         "note-with-anchors",
         {
@@ -359,7 +359,7 @@ REJECTIONS = [
         },
         "out_of_range",
         "anchors has 1 items; expected 0..0",
-    ),  # fmt: skip
+    ),
     (
         "measure-anchor-patch",
         {
@@ -372,7 +372,7 @@ REJECTIONS = [
         },
         "out_of_range",
         "anchors[0] patch=30",
-    ),  # fmt: skip
+    ),
     (
         "measure-anchor-u",
         {
@@ -385,7 +385,7 @@ REJECTIONS = [
         },
         "not_finite",
         "anchors[0][3]=nan",
-    ),  # fmt: skip
+    ),
     (
         "note-edit-anchors",
         {"type": "annotation.edit", "annotation": "a1", "anchors": [["n1", 1, 0, 0]]},
