@@ -25,14 +25,16 @@ import { Ephemeral } from "./ephemeral.js";
 import { userMessage } from "./errors.js";
 import { Follow } from "./follow.js";
 import { History } from "./history.js";
-import { askName, guestKey, readClaims } from "./identity.js";
+import { askName, joinFields } from "./identity.js";
 import { wireCanvas } from "./input.js";
 import { anchorWorld } from "./measure.js";
 import { Overlays } from "./overlays.js";
+import { linkToken, socketUrl } from "./link.js";
 import { Panels } from "./panels.js";
 import { Permissions } from "./permissions.js";
 import { CLICK_THROUGH } from "./picking.js";
-import { Replay } from "./replay.js";
+import { FIRST_N } from "./prepare.js";
+import { takePreparer } from "./preparer.js";
 import { nodeMatrix, playbackPosition, sceneHash, segmentAt, trackDuration } from "./scene.js";
 import { Surfaces } from "./surfaces.js";
 import { LinkState } from "./states.js";
@@ -41,6 +43,7 @@ import { Viewer, matrixFromRows } from "./viewer.js";
 
 /**
  * @typedef {import("./scene.js").Scene} Scene
+ * @typedef {import("./replay.js").Replay} Replay
  * @typedef {{node: string, patch: number, u: number, v: number}} Anchor  a point picked on a surface
  */
 
@@ -54,11 +57,10 @@ export class App {
   #permissionsOf = null;
 
   constructor() {
-    const params = new URLSearchParams(location.hash.slice(1));
-    this.token = params.get("token") ?? new URLSearchParams(location.search).get("token") ?? "";
+    this.token = linkToken();
     /** One object for every adjustable setting. */
     this.state = {
-      n: 4,
+      n: FIRST_N,
       auto: true,
       tool: "orbit",
       gizmo: /** @type {string | null} */ (null),
@@ -78,6 +80,7 @@ export class App {
     this.replay = null;
     /** @type {Promise<void> | null} */
     this.sessionInfo = null;
+    this.preparer = takePreparer();
     this.surfaces = new Surfaces(this);
     this.detail = new Detail(this);
     this.overlays = new Overlays(this);
@@ -85,24 +88,21 @@ export class App {
     this.follow = new Follow(this);
     this.history = new History(this);
     this.link = new LinkState(this);
-    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
     // A link without a name lets the guest name themselves (asked before joining); a reusable
     // one makes each tab a participant of its own (identity.js).
-    const claims = readClaims(this.token);
-    /** @type {Record<string, string>} */
-    const hello = {};
-    if (claims?.reusable) hello.guest = guestKey(this.token);
-    const named = !claims || claims.name !== "";
-    this.conn = new Connection(`${scheme}//${location.host}/ws`, this.token, {
+    const fields = joinFields(this.token);
+    /** @type {number | null} performance.now() of the first frame that drew every model */
+    this.completeAt = null;
+    this.conn = new Connection(socketUrl(), this.token, {
       scene: (scene, changed) => this.onScene(scene, changed),
       eph: (frame) => this.eph.receive(frame),
       status: (status, detail) => this.onStatus(status, detail),
       error: (code, message) => this.link.error(code, message),
-    }, { hello, start: named && this.token !== "" });
+    }, { hello: fields ?? {}, start: fields !== null && this.token !== "" });
     if (!this.token) queueMicrotask(() => this.link.end("no_link"));
-    else if (!named) {
-      askName(/** @type {import("./identity.js").LinkClaims} */ (claims)).then((name) => {
-        hello.name = name;
+    else if (fields === null) {
+      askName(this.token).then(() => {
+        this.conn.hello = joinFields(this.token) ?? {};
         this.conn.open();
       });
     }
@@ -121,6 +121,7 @@ export class App {
       this.updateMatrices();
       this.overlays.frame();
     };
+    this.viewer.onRendered = () => this.rendered();
     this.viewer.onCamera = throttle(100, () => this.eph.sendCamera());
     // The user turning the view by hand stops following (follow.js).
     this.viewer.orbit.addEventListener("start", () => this.follow.userMoved());
@@ -194,6 +195,20 @@ export class App {
     const distance = Math.max(3 * spread, 0.35 * (view?.diagonal ?? 100));
     this.follow.userMoved();
     await flyTo(this, centre, distance);
+  }
+
+  /** Whether every node of the shown scene has its geometry in the view. */
+  get complete() {
+    const scene = this.shown;
+    return scene !== null && this.surfaces.building === 0 && this.viewer.nodes.size === scene.nodes.size;
+  }
+
+  /** A frame was drawn: the first one that shows every model is the page's first complete
+   * frame, and the time to load what only later needs is after it. */
+  rendered() {
+    if (this.completeAt !== null || !this.complete || this.viewer.nodes.size === 0) return;
+    this.completeAt = performance.now();
+    this.viewer.loadGizmo(); // the gizmo's code, for the first drag
   }
 
   /** `Authorization` header of the page's HTTP requests. */
@@ -288,6 +303,8 @@ export class App {
       if (!r.ok) throw new Error(`session info: HTTP ${r.status}`);
       const meta = (await r.json()).meta ?? {};
       if (typeof meta.replay !== "string") return;
+      // The recording's reader is only for replay sessions: a chunk of its own.
+      const { Replay } = await import("./replay.js");
       const replay = new Replay(this, meta);
       this.replay = replay;
       this.refreshAll();

@@ -2,9 +2,8 @@
 // server checks it), the display name a guest gives when the link has none (asked once, kept
 // in localStorage per session), and the guest key of a reusable link (docs/protocol.md
 // section 11), kept in sessionStorage so that a reload of the tab is the same person while
-// another tab is another one.
-
-import { $ } from "./ui.js";
+// another tab is another one. DOM-free but for the name dialog, and import-free: boot.js, which
+// sends the first hello before the view loads, bundles it.
 
 /**
  * @typedef {object} LinkClaims  the token's payload as the page reads it (unverified)
@@ -63,7 +62,7 @@ function write(store, key, value) {
 export function guestKey(token) {
   const slot = `lattice.guest.${token.slice(-16)}`;
   let key = read(sessionStorage, slot);
-  if (!key || !/^[A-Za-z0-9]{16,64}$/.test(key)) {
+  if (!key || !/^[0-9a-f]{32}$/.test(key)) {
     const bytes = crypto.getRandomValues(new Uint8Array(16));
     key = [...bytes].map((b) => b.toString(16).padStart(2, "0")).join("");
     write(sessionStorage, slot, key);
@@ -71,28 +70,48 @@ export function guestKey(token) {
   return key;
 }
 
+/** @param {string} session */
+const nameSlot = (session) => `lattice.name.${session}`;
+
 /**
- * The display name to join with when the link has none: the one given before in this session,
- * else asked in the join dialog. Resolves with the name (never empty).
- * @param {LinkClaims} claims
- * @returns {Promise<string>}
+ * The hello's further fields for this link (`guest` for a reusable one, the `name` a guest
+ * gave for one without a name), or null while that name is still to be asked.
+ * @param {string} token
+ * @returns {Record<string, string> | null}
  */
-export function askName(claims) {
-  const slot = `lattice.name.${claims.session}`;
-  const known = read(localStorage, slot);
-  if (known && known.trim()) return Promise.resolve(known.trim());
-  const dialog = $("join");
-  const field = $("join-name");
+export function joinFields(token) {
+  const claims = readClaims(token);
+  /** @type {Record<string, string>} */
+  const fields = {};
+  if (claims?.reusable) fields.guest = guestKey(token);
+  if (claims && claims.name === "") {
+    const name = read(localStorage, nameSlot(claims.session))?.trim();
+    if (!name) return null;
+    fields.name = name;
+  }
+  return fields;
+}
+
+/**
+ * Ask the guest's name in the join dialog and keep it for the session. Resolves once given.
+ * @param {string} token
+ * @returns {Promise<void>}
+ */
+export function askName(token) {
+  const claims = readClaims(token);
+  const dialog = /** @type {HTMLElement} */ (document.getElementById("join"));
+  const field = /** @type {HTMLInputElement} */ (document.getElementById("join-name"));
+  const form = /** @type {HTMLFormElement} */ (document.getElementById("join-form"));
   dialog.hidden = false;
   field.focus();
   return new Promise((resolve) => {
-    $("join-form").onsubmit = (/** @type {Event} */ e) => {
+    form.onsubmit = (e) => {
       e.preventDefault();
-      const name = String(field.value).trim().slice(0, 200);
+      const name = field.value.trim().slice(0, 200);
       if (!name) return;
-      write(localStorage, slot, name);
+      write(localStorage, nameSlot(claims?.session ?? ""), name);
       dialog.hidden = true;
-      resolve(name);
+      resolve();
     };
   });
 }

@@ -144,8 +144,7 @@ function schedule(scene, op, playing, position, rate) {
   }
   const pb = scene.playback;
   const before = segmentAt(pb, at);
-  // The timeline position at `at` (clamped to the tracks, or wrapped when looping), as
-  // session/optypes/timeline.py's _schedule takes it: not the raw position.
+  // The timeline position at `at`: clamped to the tracks' end, or wrapped when looping.
   const here = playbackPosition(scene, at);
   const newest = pb.current;
   /** @type {Segment} */
