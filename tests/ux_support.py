@@ -5,7 +5,8 @@ connection through it.
 
 The scene: ``mandible`` is the generated demo mandible (in mm) with the jaw track, paused at 0
 (where its pose is the identity); ``skin`` is a sphere around it at opacity 0.2, like the faded
-skin of a real case, so that a click on the bone must pass through it.
+skin of a real case, so that a click on the bone must pass through it. Both sit away from the
+world origin (at OFFSET), as models in scanner coordinates do.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from PIL import Image
 
 from lattice_core.demo import demo_model
 from lattice_core.mesh import LatticeMesh
-from session.demo import jaw_track
+from session.demo import GENERATED_HINGE, Hinge, jaw_track
 from session.server import ServerConfig, start_server
 from tests.shapes import icosphere
 from tests.web_support import WEB
@@ -32,6 +33,7 @@ from tests.web_support import WEB
 SESSION = "ux"
 BACKGROUND = np.array([0x20, 0x24, 0x2B])
 IDENTITY = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]
+OFFSET = np.array([40.0, -30.0, 80.0])  # mm
 VIEWPORT = {"width": 820, "height": 560}
 #: Seconds a page may take to show what another one did. These are bounds on waiting, not
 #: latency claims: software rendering on a loaded two-core machine draws one frame in seconds.
@@ -67,7 +69,8 @@ async def start_ux_server(data: Path):
     server = running.server
     await server.create_session(SESSION, name="Issue 24")
     room = await server.room(SESSION)
-    mandible = demo_model()
+    demo = demo_model()
+    mandible = demo.with_vertices(demo.vertices + OFFSET)
     parts = [
         ("skin", "Skin", skin_around(mandible), (0.96, 0.80, 0.69), 0.2),
         ("mandible", "Mandible", mandible, (0.93, 0.89, 0.80), 1.0),
@@ -77,7 +80,10 @@ async def start_ux_server(data: Path):
         entry = await asyncio.to_thread(server.models.put_mesh, mesh)
         ops.append({"type": "node.add", "node": node, "model": entry.sha256, "name": name,
                     "color": list(color), "opacity": opacity})  # fmt: skip
-    times, poses = jaw_track()
+    hinge = GENERATED_HINGE
+    times, poses = jaw_track(
+        Hinge(tuple(np.add(hinge.point, OFFSET)), hinge.opening_sign, hinge.forward)
+    )
     ops.append({"type": "track.add", "track": "jaw", "node": "mandible", "times": times,
                 "poses": poses})  # fmt: skip
     last = 0

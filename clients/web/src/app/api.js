@@ -2,7 +2,7 @@
 // docs/web-client.md. Methods that change the scene send one op and return a Promise of its seq
 // once the server has made it durable; a refusal rejects with the protocol's error code.
 
-import { Vector3 } from "three";
+import { Quaternion, Vector3 } from "three";
 
 import { VIEWS, resetView, standardView } from "./camera.js";
 import { formatMeasurement, measurementValue } from "./measure.js";
@@ -89,13 +89,14 @@ export function makeApi(app) {
     setLock: (node, locked) => app.history.edit({ type: "node.lock", node, locked }),
     /**
      * Put a model back in the pose it was built in (identity transform); every shown model
-     * when none is named. One op per model, each undoable.
+     * when none is named. One op per model, undone together; resolves with the last seq.
      * @param {string} [node]
      */
     resetModel(node) {
       const scene = app.scene;
       const ids = node === undefined ? [...(scene?.nodes.keys() ?? [])] : [node];
-      return Promise.all(ids.map((id) => app.history.edit({ type: "node.transform", node: id, transform: IDENTITY })));
+      const ops = ids.map((id) => ({ type: "node.transform", node: id, transform: IDENTITY }));
+      return app.history.edits(ops, node === undefined ? "reset of every model" : `reset of ${node}`);
     },
     /**
      * @param {string} node @param {number} patch @param {number} u @param {number} v
@@ -286,6 +287,21 @@ export function makeApi(app) {
       app.selected = node;
       app.viewer.select(node, "translate");
       app.viewer.setGizmoWorld(world);
+      app.eph.gizmo(end);
+    },
+    /**
+     * Drive the rotate gizmo as a drag on one of its rings would: turn the node by `degrees`
+     * about a world axis through the gizmo (the node's centre, or the pivot set with
+     * setPivot), streaming it; with `end`, commit it as one op.
+     * @param {string} node @param {number[]} axis @param {number} degrees @param {boolean} [end]
+     */
+    turn(node, axis, degrees, end = false) {
+      if (app.viewer.selected !== node || app.viewer.mode !== "rotate") {
+        app.selected = node;
+        app.viewer.select(node, "rotate");
+      }
+      const turn = new Quaternion().setFromAxisAngle(new Vector3(...axis).normalize(), (degrees * Math.PI) / 180);
+      app.viewer.proxy.quaternion.premultiply(turn);
       app.eph.gizmo(end);
     },
     /**

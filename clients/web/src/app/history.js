@@ -9,7 +9,7 @@
 /**
  * @typedef {import("./conference.js").App} App
  * @typedef {import("./scene.js").Scene} Scene
- * @typedef {{label: string, forward: any, inverse: any}} Entry
+ * @typedef {{label: string, forward: any[], inverse: any[]}} Entry  the ops of one step, each way
  */
 
 /** Entries kept each way. */
@@ -99,17 +99,27 @@ export class History {
    * @returns {Promise<number>} its seq
    */
   edit(op) {
+    return this.edits([op], describe(op));
+  }
+
+  /**
+   * Send several edits as one step of the history (e.g. every model reset at once): one undo
+   * takes them all back.
+   * @param {any[]} ops
+   * @param {string} label
+   * @returns {Promise<number>} the seq of the last one
+   */
+  async edits(ops, label) {
     const scene = this.app.scene;
-    const inverse = scene ? inverseOf(scene, op) : null;
-    return this.app.submit(op).then((seq) => {
-      if (inverse) {
-        this.done.push({ label: describe(op), forward: op, inverse });
-        if (this.done.length > DEPTH) this.done.shift();
-        this.undone = [];
-        this.onChange?.();
-      }
-      return seq;
-    });
+    const inverse = scene ? ops.map((op) => inverseOf(scene, op)) : [];
+    const seqs = await Promise.all(ops.map((op) => this.app.submit(op)));
+    if (inverse.length && inverse.every((op) => op !== null)) {
+      this.done.push({ label, forward: ops, inverse: inverse.reverse() });
+      if (this.done.length > DEPTH) this.done.shift();
+      this.undone = [];
+      this.onChange?.();
+    }
+    return Math.max(...seqs);
   }
 
   /**
@@ -138,9 +148,9 @@ export class History {
     // If the op is refused (the target was removed meanwhile, the role changed) the entry is
     // dropped; submit has shown why.
     try {
-      const seq = await this.app.submit(entry[side]);
+      const seqs = await Promise.all(entry[side].map((op) => this.app.submit(op)));
       to.push(entry);
-      return seq;
+      return Math.max(...seqs);
     } finally {
       this.onChange?.();
     }
