@@ -197,7 +197,15 @@ export function makeApi(app) {
       app.updateMatrices();
       app.viewer.scene.updateMatrixWorld();
       const p = app.viewer.surfacePoint(view, { patch: anchor[1], u: anchor[2], v: anchor[3] }, new Vector3(), 0);
-      p.applyMatrix4(view.group.matrixWorld).project(app.viewer.camera);
+      return this.screenOf(p.applyMatrix4(view.group.matrixWorld).toArray());
+    },
+    /**
+     * Client pixels [x, y] of a world point in the current view.
+     * @param {number[]} point
+     */
+    screenOf(point) {
+      app.viewer.camera.updateMatrixWorld();
+      const p = new Vector3().fromArray(point).project(app.viewer.camera);
       const box = app.viewer.canvas.getBoundingClientRect();
       return [box.left + ((p.x + 1) / 2) * box.width, box.top + ((1 - p.y) / 2) * box.height];
     },

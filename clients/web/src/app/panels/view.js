@@ -1,6 +1,7 @@
 // View: the standard anatomical views and "reset view" (camera.js), undo and redo of this
-// page's edits (the buttons over the view; Ctrl+Z / Ctrl+Shift+Z in input.js), and the scale
-// bar, kept to the camera every frame.
+// page's edits (the buttons over the view; Ctrl+Z / Ctrl+Shift+Z in input.js), the scale bar,
+// kept to the camera every frame, and the Panel button that opens the side panel as a drawer on
+// narrow windows (app.css).
 
 import { VIEWS } from "../camera.js";
 import { scaleBar } from "../measure.js";
@@ -13,6 +14,12 @@ export function viewPanel(app) {
     /** @type {HTMLButtonElement} */ (button).onclick = () => app.api.view(name);
   }
   $("reset-view").onclick = () => app.api.resetView();
+  const toggle = $("panel-toggle");
+  toggle.onclick = () => {
+    const open = document.body.classList.toggle("panel-open");
+    toggle.setAttribute("aria-expanded", String(open));
+    if (open) /** @type {HTMLElement | null} */ ($("side").querySelector("button, input, select"))?.focus();
+  };
   $("undo").onclick = () => app.api.undo().catch(() => {});
   $("redo").onclick = () => app.api.redo().catch(() => {});
   const buttons = () => {
