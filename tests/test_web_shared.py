@@ -67,7 +67,7 @@ async def test_every_page_shows_the_committed_playback_rate(fresh):
     ratio = ((t1[0] - t0[0]) % 2.2) / (t1[1] - t0[1])
     assert ratio == pytest.approx(0.5, abs=0.05)
     # A reload shows the committed rate, not the menu's default.
-    await p.reload()
+    await p.reload(wait_until="domcontentloaded")
     await until(p, f"{APP} && {APP}.state().synced && {APP}.state().shown.length === 2", 60)
     await until(p, "document.getElementById('rate').value === '0.5'")
     # A rate the menu does not offer (set by a script) is shown as an entry of its own.
@@ -108,7 +108,7 @@ async def test_viewers_follow_the_presenter_and_late_joiners_get_its_camera_at_o
         )
         assert camera["eye"] == pytest.approx(eye) and camera["target"] == pytest.approx(target)
         # And so does a reload.
-        await late.reload()
+        await late.reload(wait_until="domcontentloaded")
         await until(late, f"{APP} && {APP}.state().synced", 60)
         camera = await until(
             late, f"(c => Math.abs(c.eye[0] - 220) < 1e-6 && c)({APP}.state().camera)", 10

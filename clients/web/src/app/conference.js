@@ -146,8 +146,10 @@ export class App {
     return this.replay ? (this.replay.player?.scene ?? null) : this.conn.scene;
   }
 
+  /** This page's role now: the scene's (a grant or revoke applies at once), else the welcome's. */
   get role() {
-    return this.conn.welcome?.role ?? null;
+    const me = this.me;
+    return (me && this.conn.scene?.participants.get(me)?.role) ?? this.conn.welcome?.role ?? null;
   }
 
   get me() {

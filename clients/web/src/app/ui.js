@@ -28,6 +28,22 @@ export function fill(list, items) {
   list.replaceChildren(...items);
 }
 
+/** @type {WeakMap<HTMLElement, string>} what each list shows now */
+const shownKeys = new WeakMap();
+
+/**
+ * Replace a list's items only when what it shows changed (`key`): a list redrawn on every
+ * update would swallow clicks (an element replaced between press and release gets none).
+ * @param {HTMLElement} list
+ * @param {string} key
+ * @param {() => Node[]} items
+ */
+export function fillIfChanged(list, key, items) {
+  if (shownKeys.get(list) === key) return;
+  shownKeys.set(list, key);
+  list.replaceChildren(...items());
+}
+
 let toastTimer = 0;
 
 /** @param {string} message */

@@ -5,7 +5,7 @@
 // the welcome's permission table (editors only their own).
 
 import { formatMeasurement, measurementValue } from "../measure.js";
-import { $, el, fill } from "../ui.js";
+import { $, el, fillIfChanged } from "../ui.js";
 
 /** @typedef {import("../conference.js").App} App */
 
@@ -33,38 +33,51 @@ export function marksPanel(app) {
     }
     const may = (/** @type {string} */ type, /** @type {string} */ author) =>
       app.editable && !app.replay && app.permissions.mayChange(app.role, type, { author, me: app.me });
-    const items = [];
+    const drawnOn = app.draft.length >= 2 ? app.draft[0].node : null;
+    /** @type {{id: string, text: string, by: string, kind: string, edit: boolean, remove: boolean, closed?: boolean, drawn?: boolean}[]} */
+    const rows = [];
     for (const [id, a] of scene.annotations) {
-      const what = a.kind === "note" ? a.text : `${a.kind} ${formatMeasurement(measurementValue(app, a))}${a.text ? ` ${a.text}` : ""}`;
-      items.push(item(app, id, what, a.by, {
-        edit: may("annotation.edit", a.by) ? () => ((editing = id), (typed = null), update()) : null,
-        remove: may("annotation.remove", a.by) ? () => app.api.removeAnnotation(id) : null,
-        editor: editing === id ? textEditor(typed ?? a.text, (text) => (typed = text), (text) => {
-          editing = null;
-          typed = null;
-          if (text !== null && text !== a.text) app.api.editAnnotation(id, { text }).catch(() => {});
-          update();
-        }) : null,
-      }));
+      const text = a.kind === "note" ? a.text : `${a.kind} ${formatMeasurement(measurementValue(app, a))}${a.text ? ` ${a.text}` : ""}`;
+      rows.push({ id, text, by: a.by, kind: "annotation", edit: may("annotation.edit", a.by), remove: may("annotation.remove", a.by) });
     }
     for (const [id, inc] of scene.incisions) {
-      const drawn = app.draft.length >= 2 && app.draft[0].node === inc.node;
-      items.push(item(app, id, `incision, ${inc.points.length} points${inc.closed ? ", closed" : ""}`, inc.by, {
-        edit: may("incision.edit", inc.by) ? () => ((editing = id), update()) : null,
-        remove: may("incision.remove", inc.by) ? () => app.api.removeIncision(id) : null,
-        editor: editing === id ? incisionEditor(inc.closed, drawn, (change) => {
-          editing = null;
-          if (change === "close") app.api.editIncision(id, { closed: !inc.closed }).catch(() => {});
+      rows.push({
+        id, text: `incision, ${inc.points.length} points${inc.closed ? ", closed" : ""}`, by: inc.by, kind: "incision",
+        edit: may("incision.edit", inc.by), remove: may("incision.remove", inc.by), closed: inc.closed, drawn: drawnOn === inc.node,
+      });
+    }
+    const key = JSON.stringify([rows, editing, app.selection, rows.map((r) => app.panels.nameOf(r.by))]);
+    fillIfChanged($("annotations"), key, () => rows.map((r) => {
+      const finish = () => {
+        editing = null;
+        typed = null;
+        update();
+      };
+      /** @type {HTMLElement | null} */
+      let editor = null;
+      if (editing === r.id && r.kind === "annotation") {
+        const old = /** @type {import("../scene.js").Annotation} */ (scene.annotations.get(r.id)).text;
+        editor = textEditor(typed ?? old, (text) => (typed = text), (text) => {
+          if (text !== null && text !== old) app.api.editAnnotation(r.id, { text }).catch(() => {});
+          finish();
+        });
+      } else if (editing === r.id) {
+        editor = incisionEditor(Boolean(r.closed), Boolean(r.drawn), (change) => {
+          if (change === "close") app.api.editIncision(r.id, { closed: !r.closed }).catch(() => {});
           if (change === "redraw") {
             const points = app.draft.map((p) => [p.patch, p.u, p.v]);
             app.draft = [];
-            app.api.editIncision(id, { points }).catch(() => {});
+            app.api.editIncision(r.id, { points }).catch(() => {});
           }
-          update();
-        }) : null,
-      }));
-    }
-    fill($("annotations"), items);
+          finish();
+        });
+      }
+      return item(app, r.id, r.text, r.by, {
+        edit: r.edit ? () => ((editing = r.id), (typed = null), update()) : null,
+        remove: r.remove ? () => (r.kind === "annotation" ? app.api.removeAnnotation(r.id) : app.api.removeIncision(r.id)) : null,
+        editor,
+      });
+    }));
   };
   return { update };
 }

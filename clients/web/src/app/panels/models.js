@@ -2,7 +2,7 @@
 // which one the gizmo edits), the gizmo (at the model's centre or a picked pivot), "reset
 // model", and the opacity below which clicks pass through a model (this page's setting).
 
-import { $, el, fill } from "../ui.js";
+import { $, el, fillIfChanged } from "../ui.js";
 
 /** @type {import("../panels.js").PanelFactory} */
 export function modelsPanel(app) {
@@ -31,7 +31,8 @@ export function modelsPanel(app) {
       // A slider held down keeps its place (the list is redrawn when its op lands); every
       // other control shows the committed value.
       if (held !== null && scene.nodes.has(held)) return;
-      fill($("nodes"), [...scene.nodes].map(([id, node]) => {
+      const key = JSON.stringify([app.selected, [...scene.nodes].map(([id, n]) => [id, n.name, n.visible, n.opacity, n.locked])]);
+      fillIfChanged($("nodes"), key, () => [...scene.nodes].map(([id, node]) => {
         const name = node.name || id;
         const visible = el("input", { type: "checkbox", checked: node.visible, className: "edit" });
         visible.dataset.op = "node.visibility";

@@ -5,7 +5,7 @@
 // shown only where the role follows.
 
 import { cssColor, participantColor } from "../colors.js";
-import { $, el, fill } from "../ui.js";
+import { $, el, fillIfChanged } from "../ui.js";
 
 /** Seconds after a chat message during which its author counts as speaking. */
 export const SPEAKING_S = 30;
@@ -15,6 +15,8 @@ export function peoplePanel(app) {
   $("follow").onchange = () => app.api.setFollow($("follow").checked);
   /** @type {string | null} the participant whose Remove awaits its confirmation */
   let removing = null;
+  // "speaking" ends SPEAKING_S after a message, with no op to say so.
+  window.setInterval(() => app.requestRefresh(), 5000);
   const update = () => {
     const scene = /** @type {import("../scene.js").Scene} */ (app.scene);
     const follow = app.follow;
@@ -26,40 +28,48 @@ export function peoplePanel(app) {
     /** @type {Map<string, number>} participant -> time of their last message */
     const spoke = new Map();
     for (const m of scene.chat) spoke.set(m.by, m.ts);
-    const items = [];
+    /** @type {{pid: string, name: string, role: string, badges: string[], color: number, actions: string[]}[]} */
+    const rows = [];
     for (const [pid, p] of scene.participants) {
       if (!p.online) continue;
       const leads = app.permissions.leads(p.role);
-      const badges = [el("span", { className: "badge" }, p.role)];
-      if (leads) badges.push(el("span", { className: "badge" }, "leads the view"));
-      else if (pid === app.me ? follow.on : follow.following.get(pid)) badges.push(el("span", { className: "badge" }, "following"));
-      if (now - (spoke.get(pid) ?? -Infinity) < SPEAKING_S) badges.push(el("span", { className: "badge speaking" }, "speaking"));
-      const swatch = el("span", { className: "swatch" });
-      swatch.style.background = cssColor(participantColor(scene, pid));
-      const row = el("div", { className: "row" }, swatch, el("span", {}, p.name + (pid === app.me ? " (you)" : "")), ...badges);
-      row.dataset.participant = pid;
+      const badges = [p.role];
+      if (leads) badges.push("leads the view");
+      else if (pid === app.me ? follow.on : follow.following.get(pid)) badges.push("following");
+      if (now - (spoke.get(pid) ?? -Infinity) < SPEAKING_S) badges.push("speaking");
       const host = (/** @type {string} */ type) => app.editable && app.permissions.mayChange(app.role, type, { target: pid, me: app.me });
-      if (host("role.grant") && p.role !== "presenter") {
-        row.append(action(`Make ${p.name} the presenter`, "Make presenter", () => app.api.grant(pid, "presenter")));
-      }
-      if (host("role.revoke") && p.role === "presenter") {
-        row.append(action(`Take the presenter role back from ${p.name}`, "Take back", () => app.api.revoke(pid)));
-      }
-      if (host("participant.kick")) {
-        const confirm = removing === pid;
-        row.append(action(`Remove ${p.name} from the session`, confirm ? "Confirm remove" : "Remove", () => {
-          if (!confirm) {
-            removing = pid;
+      const actions = [];
+      if (host("role.grant") && p.role !== "presenter") actions.push("grant");
+      if (host("role.revoke") && p.role === "presenter") actions.push("revoke");
+      if (host("participant.kick")) actions.push(removing === pid ? "confirm" : "kick");
+      rows.push({ pid, name: p.name + (pid === app.me ? " (you)" : ""), role: p.role, badges, color: participantColor(scene, pid), actions });
+    }
+    fillIfChanged($("people"), JSON.stringify(rows), () => rows.map((r) => {
+      const swatch = el("span", { className: "swatch" });
+      swatch.style.background = cssColor(r.color);
+      const badges = r.badges.map((b) => el("span", { className: b === "speaking" ? "badge speaking" : "badge" }, b));
+      const line = el("div", { className: "row" }, swatch, el("span", {}, r.name), ...badges);
+      line.dataset.participant = r.pid;
+      const name = /** @type {import("../scene.js").Participant} */ (scene.participants.get(r.pid)).name;
+      for (const act of r.actions) {
+        if (act === "grant") line.append(action(`Make ${name} the presenter`, "Make presenter", () => app.api.grant(r.pid, "presenter")));
+        if (act === "revoke") line.append(action(`Take the presenter role back from ${name}`, "Take back", () => app.api.revoke(r.pid)));
+        if (act === "kick") {
+          line.append(action(`Remove ${name} from the session`, "Remove", () => {
+            removing = r.pid;
             update();
             return Promise.resolve(0);
-          }
-          removing = null;
-          return app.api.kick(pid);
-        }));
+          }));
+        }
+        if (act === "confirm") {
+          line.append(action(`Confirm: remove ${name} from the session`, "Confirm remove", () => {
+            removing = null;
+            return app.api.kick(r.pid);
+          }));
+        }
       }
-      items.push(el("li", {}, row));
-    }
-    fill($("people"), items);
+      return el("li", {}, line);
+    }));
   };
   return { update };
 }
