@@ -265,7 +265,11 @@ export function makeApi(app) {
       return { exact, rendered: [shown.x, shown.y, shown.z], diagonal: view.diagonal };
     },
     /** renderer.info: GPU memory held and the last frame's draw calls. */
-    rendererInfo: () => ({ ...app.viewer.renderer.info.memory, ...app.viewer.renderer.info.render }),
+    rendererInfo: () => ({
+      ...app.viewer.renderer.info.memory,
+      ...app.viewer.renderer.info.render,
+      programs: (app.viewer.renderer.info.programs ?? []).map((p) => p.name),
+    }),
     /**
      * Time in ms to re-tessellate every shown node at n with the cached plan (warm): new
      * lattice positions, then positions and normals into existing buffers, as a drag does.

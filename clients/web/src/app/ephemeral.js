@@ -50,7 +50,7 @@ export class Ephemeral {
     if (f.kind === "pointer") {
       if (f.anchor) this.pointers.set(f.by, f.anchor);
       else this.pointers.delete(f.by);
-      app.overlays.update();
+      app.requestRefresh();
     } else if (f.kind === "drag") {
       if (f.end) this.drags.delete(`${f.by}|${f.node}`);
       else this.drags.set(`${f.by}|${f.node}`, f.transform);

@@ -87,10 +87,10 @@ function click(app, x, y) {
       app.draft = [];
       app.api.measure(tool, anchors, pinText("")).catch(() => {});
     }
-    app.overlays.update();
+    app.requestRefresh();
   } else {
     if (app.draft.length && app.draft[0].node !== hit.node) app.draft = [];
     app.draft.push(hit);
-    app.overlays.update();
+    app.requestRefresh();
   }
 }

@@ -45,7 +45,8 @@ export class Overlays {
     return this.layer;
   }
 
-  /** Pins, pointers, measurements and incision lines of every shown node. */
+  /** Pins, pointers, measurements and incision lines of every shown node. Draws nothing
+   * itself: it runs in a frame, or its caller asks for one (App.requestRefresh). */
   update() {
     const app = this.app;
     const scene = app.shown;
@@ -111,7 +112,6 @@ export class Overlays {
       layer.label(`span|${key}`, text(), MEASURE, key === selected ? "measure selected" : "measure", key);
     }
     layer.end(spans);
-    app.viewer.render();
   }
 
   /** Every frame: labels and measurement segments follow the camera and the models. */

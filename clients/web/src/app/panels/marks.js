@@ -17,7 +17,7 @@ export function marksPanel(app) {
   $("incise-done").onclick = () => {
     const draft = app.draft;
     app.draft = [];
-    app.overlays.update();
+    app.requestRefresh();
     if (draft.length < 2) return;
     app.api.addIncision(draft[0].node, draft.map((p) => [p.patch, p.u, p.v])).catch(() => {});
   };

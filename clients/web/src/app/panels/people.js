@@ -15,8 +15,11 @@ export function peoplePanel(app) {
   $("follow").onchange = () => app.api.setFollow($("follow").checked);
   /** @type {string | null} the participant whose Remove awaits its confirmation */
   let removing = null;
-  // "speaking" ends SPEAKING_S after a message, with no op to say so.
-  window.setInterval(() => app.requestRefresh(), 5000);
+  // "speaking" ends SPEAKING_S after a message, with no op to say so: the list alone is
+  // redrawn then (a frame of the view costs seconds under software rendering).
+  window.setInterval(() => {
+    if ($("people").querySelector(".speaking")) update();
+  }, 5000);
   const update = () => {
     const scene = /** @type {import("../scene.js").Scene} */ (app.scene);
     const follow = app.follow;
