@@ -104,9 +104,15 @@ def _serve_scenes(args: argparse.Namespace, names: list[str]) -> int:
             session = await build_scene(server, name)
             module = scenes.load(name)
             signer = server.signer
+            host = server.link(signer.mint(session, "host", name="Host"))
             presenter = server.link(signer.mint(session, "presenter", name="Presenter"))
-            viewer = server.link(signer.mint(session, "viewer", name="Viewer"))
-            print(f"\n{name}: {module.TITLE}\n  presenter: {presenter}\n  viewer:    {viewer}")
+            # One link for the whole audience: each page that opens it is a participant of its
+            # own, asked for a name.
+            viewers = server.link(signer.mint(session, "viewer", reusable=True))
+            print(
+                f"\n{name}: {module.TITLE}\n  host:      {host}\n  presenter: {presenter}"
+                f"\n  viewers:   {viewers}"
+            )
         print(flush=True)
         sys.stderr.flush()
 

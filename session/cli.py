@@ -226,6 +226,11 @@ def add_token(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="", help="participant name shown to others")
     parser.add_argument("--participant", help="participant id (default: a new random one)")
     parser.add_argument(
+        "--reusable",
+        action="store_true",
+        help="a link for several people: every page that opens it is a participant of its own",
+    )
+    parser.add_argument(
         "--ttl",
         type=float,
         default=DEFAULT_TTL,
@@ -261,7 +266,12 @@ def run_token(args: argparse.Namespace) -> int:
     if not args.session:
         raise SystemExit("lattice token: --session is required (or --admin)")
     token = signer.mint(
-        args.session, args.role, name=args.name, ttl=args.ttl, participant=args.participant
+        args.session,
+        args.role,
+        name=args.name,
+        ttl=args.ttl,
+        participant=args.participant,
+        reusable=args.reusable,
     )
     created = asyncio.run(
         ensure_session(args.data, args.session, store_url=args.store, prefix=args.redis_prefix)

@@ -172,6 +172,8 @@ class Room:
         # Who is connected, per participant: (node, connection key) pairs, so that a room that
         # sequences for several processes (session.cluster) counts theirs too.
         self._presence: dict[str, set[tuple[str, str]]] = {}
+        # The newest frame of each sticky ephemeral kind per sender, for late joiners.
+        self._sticky: dict[tuple[str, str], bytes] = {}
         self._windows: dict[tuple[str, str], _Window] = {}
         self._waiting_acks: dict[int, list[tuple[Connection, int]]] = {}
         self._ring: deque[tuple[int, bytes]] = deque(maxlen=config.ring_ops)
@@ -616,6 +618,8 @@ class Room:
         if present:
             return
         del self._presence[pid]
+        for key in [key for key in self._sticky if key[0] == pid]:
+            del self._sticky[key]
         person = self.scene.participants.get(pid)
         if person is not None and person.online and not self._closing and self.failed is None:
             self.submit_system({"type": "participant.leave", "participant": pid})
@@ -667,6 +671,14 @@ class Room:
         assert conn.participant is not None
         self.depart(conn.participant, (LOCAL, _key_of(conn)))
 
+    def send_presence(self, conn: Connection) -> None:
+        """Queue for a joining connection the newest sticky ephemeral frame (camera,
+        follow, following) of every other participant online, so that it shows the presenter's
+        view at once instead of at the presenter's next move."""
+        for (sender, kind), data in self._sticky.items():
+            if sender != conn.participant:
+                conn.send_ephemeral((sender, kind, None), data)
+
     def ephemeral(self, conn: Connection, frame: dict) -> None:
         """Validate, stamp and fan out one ephemeral frame to every other connection."""
         pid = conn.participant
@@ -687,6 +699,8 @@ class Room:
 
     def fan_out_ephemeral(self, key: tuple, data: bytes, sender: Connection | None) -> None:
         """Queue an ephemeral frame on every connection but its sender's."""
+        if EPHEMERAL_KINDS[key[1]].sticky:
+            self._sticky[(key[0], key[1])] = data
         for other in self.connections:
             if other is not sender:
                 other.send_ephemeral(key, data)

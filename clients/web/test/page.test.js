@@ -27,7 +27,7 @@ test("boot's hello encodes as @msgpack/msgpack encodes it", () => {
   assert.throws(() => encodeSimpleMap({ v: 300 }), /not encodable/);
 });
 
-test("permissions come from the welcome's table, the fallback only before it", () => {
+test("permissions come from the welcome's table; before it nothing is allowed", () => {
   const table = { ops: { "node.opacity": ["viewer"] }, eph: { follow: ["editor"] }, own_only: {} };
   const p = new Permissions(table);
   assert.equal(p.mayApply("viewer", "node.opacity"), true);
@@ -36,10 +36,9 @@ test("permissions come from the welcome's table, the fallback only before it", (
   assert.equal(p.leads("editor"), true);
   assert.equal(p.leads("host"), false);
   assert.equal(p.mayApply(null, "node.opacity"), false);
-  const fallback = new Permissions(undefined);
-  assert.equal(fallback.mayApply("editor", "node.opacity"), true);
-  assert.equal(fallback.mayApply("viewer", "node.opacity"), false);
-  assert.equal(fallback.leads("presenter"), true);
+  const before = new Permissions(undefined); // before the first welcome nothing is allowed
+  assert.equal(before.mayApply("host", "node.opacity"), false);
+  assert.equal(before.leads("presenter"), false);
   assert.equal(new Permissions({ ops: "nonsense" }).mayApply("host", "node.opacity"), false);
 });
 

@@ -8,6 +8,7 @@
 // build.mjs bundles it on its own (link.js inlined), so the page need not fetch anything else
 // before it runs.
 
+import { joinFields } from "./identity.js";
 import { bootParts, clientId, encodeSimpleMap, linkToken, socketUrl, workerUrl } from "./link.js";
 
 /**
@@ -35,13 +36,16 @@ function boot() {
       worker = null; // the page prepares the models itself
     }
   }
+  // A guest who has yet to give a name joins once the view has asked it (identity.js).
+  const fields = joinFields(token);
+  if (fields === null) return;
   const address = socketUrl();
   const ws = new WebSocket(address);
   ws.binaryType = "arraybuffer";
   /** @type {EarlySocket} */
   const socket = { ws, url: address, token, client: clientId(), messages: [], closed: null };
   ws.onopen = () => {
-    ws.send(encodeSimpleMap({ t: "hello", v: 1, token, client: socket.client, resume: null, inline_models: true }));
+    ws.send(encodeSimpleMap({ t: "hello", v: 1, token, client: socket.client, resume: null, inline_models: true, ...fields }));
   };
   ws.onmessage = (event) => {
     if (!(event.data instanceof ArrayBuffer)) return;

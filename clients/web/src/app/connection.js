@@ -68,11 +68,15 @@ export class Connection {
    * @param {string} url ws:// or wss:// URL of /ws
    * @param {string} token
    * @param {Listener} listener
+   * @param {{hello?: Record<string, string>, start?: boolean}} [options] `hello`: further
+   *   fields of every hello (`name`, `guest`: docs/protocol.md section 3.1); `start: false`
+   *   waits for open() (the page first asks the guest's name)
    */
-  constructor(url, token, listener) {
+  constructor(url, token, listener, options = {}) {
     this.url = url;
     this.token = token;
     this.listener = listener;
+    this.hello = options.hello ?? {};
     this.client = clientId();
     /** @type {Scene | null} */
     this.scene = null;
@@ -100,7 +104,7 @@ export class Connection {
     this.inlineSettled = Promise.resolve();
     /** @type {() => void} */
     this.settleInline = () => {};
-    this.open();
+    if (options.start !== false) this.open();
   }
 
   /**
@@ -146,7 +150,7 @@ export class Connection {
     if (inline) this.expectInline();
     ws.onopen = () => {
       const resume = this.scene ? [this.epoch, this.seq] : null;
-      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume, inline_models: inline });
+      this.send({ t: "hello", v: 1, token: this.token, client: this.client, resume, inline_models: inline, ...this.hello });
     };
     this.listen(ws);
   }

@@ -1,20 +1,8 @@
 // What a role may do, as far as the page needs to know it: which controls to enable, and whose
 // camera to follow. The server's welcome carries its table (`permissions`: {ops: {type:
-// [roles]}, eph: {kind: [roles]}, own_only: {type: [roles]}}); the page keeps no copy of its
-// own except the fallback below, used only before the first welcome. The server decides
+// [roles]}, eph: {kind: [roles]}, own_only: {type: [roles]}, not_on_self: [type]}); the page
+// keeps no copy of its own: before the first welcome nothing is allowed. The server decides
 // either way: it refuses what a role may not do.
-
-const CONTENT = ["bot", "editor", "host", "presenter"];
-const STAGE = ["bot", "host", "presenter"];
-const FALLBACK = {
-  ops: Object.fromEntries([
-    ...["node.transform", "node.opacity", "node.visibility", "annotation.add", "incision.add"].map((t) => [t, CONTENT]),
-    ...["playback.play", "playback.pause", "playback.seek", "playback.rate"].map((t) => [t, STAGE]),
-    ["chat.post", [...CONTENT, "viewer"]],
-  ]),
-  eph: { camera: STAGE, follow: STAGE, drag: CONTENT, pointer: [...CONTENT, "viewer"] },
-  own_only: {},
-};
 
 /**
  * @param {unknown} table
@@ -23,12 +11,14 @@ const FALLBACK = {
 const rolesBy = (table) => (table && typeof table === "object" ? /** @type {Record<string, string[]>} */ (table) : {});
 
 export class Permissions {
-  /** @param {any} [table] a welcome's `permissions` (the fallback when absent) */
+  /** @param {any} [table] a welcome's `permissions` (nothing allowed when absent) */
   constructor(table) {
-    const source = table && typeof table === "object" ? table : FALLBACK;
+    const source = table && typeof table === "object" ? table : {};
     this.ops = rolesBy(source.ops);
     this.eph = rolesBy(source.eph);
     this.ownOnly = rolesBy(source.own_only);
+    /** @type {string[]} */
+    this.notOnSelf = Array.isArray(source.not_on_self) ? source.not_on_self : [];
   }
 
   /**
@@ -39,6 +29,20 @@ export class Permissions {
   mayApply(role, type) {
     const roles = this.ops[type];
     return typeof role === "string" && Array.isArray(roles) && roles.includes(role);
+  }
+
+  /**
+   * Whether `role` may send an op of `type` on something `author` made (own-only rules), or
+   * on `target` participant (never yourself where the table says so).
+   * @param {string | null | undefined} role
+   * @param {string} type
+   * @param {{author?: string | null, target?: string | null, me?: string | null}} what
+   */
+  mayChange(role, type, { author = null, target = null, me = null }) {
+    if (!this.mayApply(role, type)) return false;
+    const own = this.ownOnly[type];
+    if (Array.isArray(own) && own.includes(/** @type {string} */ (role)) && author !== null && author !== me) return false;
+    return !(this.notOnSelf.includes(type) && target !== null && target === me);
   }
 
   /**

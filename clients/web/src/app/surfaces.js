@@ -7,6 +7,7 @@ import { createLatticeMesh } from "../lattice/mesh.js";
 import { buildStencil } from "../lattice/rounding.js";
 import { LatticeSurface } from "../lattice/surface.js";
 import { userMessage } from "./errors.js";
+import { DEFAULT_UNITS, modelUnits } from "./measure.js";
 import { toast } from "./ui.js";
 
 /**
@@ -42,6 +43,8 @@ export class Surfaces {
     this.entries = new Map();
     /** @type {Map<string, RoundingStencil>} model|weights -> stencil */
     this.stencils = new Map();
+    /** @type {Map<string, string>} model -> its length unit, once decoded */
+    this.units = new Map();
     this.builds = 0;
   }
 
@@ -67,6 +70,15 @@ export class Surfaces {
   }
 
   /**
+   * The length unit of a shown node's model (millimetres until its model is decoded).
+   * @param {string} node
+   */
+  unitsOf(node) {
+    const model = this.app.shown?.nodes.get(node)?.model;
+    return (model && this.units.get(model)) || DEFAULT_UNITS;
+  }
+
+  /**
    * A model, decoded, with its rounding stencil and its first tessellation; its bytes must hash
    * to its name (prepare.js checks).
    * @param {string} sha
@@ -74,12 +86,10 @@ export class Surfaces {
   load(sha) {
     let model = this.models.get(sha);
     if (!model) {
-      model = this.app.preparer.prepare(sha, () => this.bytes(sha)).then((prepared) => ({
-        base: prepared.decoded,
-        stencil: prepared.stencil,
-        plan: prepared.first.plan,
-        first: prepared.first,
-      }));
+      model = this.app.preparer.prepare(sha, () => this.bytes(sha)).then((prepared) => {
+        this.units.set(sha, modelUnits(prepared.decoded));
+        return { base: prepared.decoded, stencil: prepared.stencil, plan: prepared.first.plan, first: prepared.first };
+      });
       model.catch(() => this.models.delete(sha)); // retry on the next scene change
       this.models.set(sha, model);
     }
@@ -155,7 +165,7 @@ export class Surfaces {
           if (current.vertices.size === 0) [first, model.first] = [model.first, null];
         }
         app.viewer.addNode(id, surface, first);
-        if (!app.viewer.framed && !app.state.follow) {
+        if (!app.viewer.framed) { // unless a presenter's camera was taken (follow.js)
           app.updateMatrices();
           app.viewer.frameAll();
         }
