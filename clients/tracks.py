@@ -158,7 +158,7 @@ def _describe_import(r: dict) -> str:
 # -- send ---------------------------------------------------------------------------------------
 
 
-def _read_track_file(path: Path) -> dict:
+def read_track_file(path: Path) -> dict:
     """A TRACK.json written by ``import``: a ``track.add`` op (any number of keyframes)."""
     if path.stat().st_size > 256 << 20:
         raise LatticeMeshError(f"{path}: over 256 MiB; not a track written by lattice track")
@@ -194,7 +194,7 @@ async def send_track(client, op: dict, per_op: int = KEYFRAMES_PER_OP) -> int:
 
 
 def _run_send(args: argparse.Namespace) -> int:
-    op = _read_track_file(args.track_file)
+    op = read_track_file(args.track_file)
     if args.node:
         op["node"] = _id_from(args.node, "node")
     return asyncio.run(_send(args, op))
@@ -258,7 +258,7 @@ def _run_plot(args: argparse.Namespace) -> int:
     else:
         if not args.point:
             raise LatticeMeshError("name the points to follow: --point NAME=X,Y,Z")
-        op = _read_track_file(Path(args.source))
+        op = read_track_file(Path(args.source))
         from session.ops import OpRejected, validate
 
         try:  # the keyframes as the server would take them (any length)

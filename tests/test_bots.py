@@ -714,3 +714,26 @@ async def test_throttled_proxy_holds_its_rate_and_passes_bytes_intact():
     assert proxy.bytes_down == len(payload) + 5 and proxy.bytes_up == 5
     with pytest.raises(ValueError, match="rate=0"):
         ThrottledProxy("127.0.0.1", port, rate=0)
+
+
+@pytest.mark.asyncio
+async def test_motion_transport_changes_reach_every_bot(server, tmp_path):
+    # The demo's real track (81 keyframes, 0.8 s), sent as a TRACK.json is: track.add+extend.
+    from scenes.stage import ASSETS
+
+    options = {"motion_hz": 6.0, "track_file": ASSETS / "jaw_hingeopenchew.json"}
+    report = (await run(config(server, "motion", 6, 2.0, options=options))).report
+    assert report["passed"], report["failures"]
+    assert report["converged"] is True and report["errors"] == 0 and report["gaps"] == 0
+    motion = report["motion"]
+    assert motion["duration"] == pytest.approx(0.8), motion
+    changes = motion["seeks"] + motion["pauses"] + motion["plays"] + motion["rates"]
+    assert changes >= 8 and motion["seeks"] >= 5 and motion["pauses"] >= 1, motion
+    # Each change reaches the five viewers, and each of them computed the pose and trail.
+    assert motion["poses"] >= 5 * (changes - 1), motion
+    assert report["op_fanout_ms"]["count"] >= 5 * (changes - 1), report["op_fanout_ms"]
+    assert report["op_fanout_ms"]["p99"] < 2_000
+    scenes = [room.committed_scene for room in server.server.rooms.values()]
+    played = [s for s in scenes if "recorded" in s.tracks]
+    assert len(played) == 1 and set(played[0].tracks) == {"recorded"}
+    assert "bots-trail" in played[0].part("trails")

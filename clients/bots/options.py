@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 # Option defaults that differ per scenario (the slow reader needs a stream it cannot keep up
 # with); an explicit option always wins.
@@ -34,6 +35,9 @@ class Options:
         one a window change).
     slice_pixels: in-plane samples of that scenario's volume (the head phantom, square slices).
     lesson_hz: steps per second of the lesson scenario's presenter.
+    motion_hz: transport changes per second of the motion scenario's presenter.
+    track_file: the track the motion scenario plays (a TRACK.json of ``lattice track import``;
+        None: the run's jaw track).
     """
 
     drag_hz: float = 30.0
@@ -54,6 +58,8 @@ class Options:
     slice_hz: float = 4.0
     slice_pixels: int = 256
     lesson_hz: float = 2.0
+    motion_hz: float = 2.0
+    track_file: Path | None = None
 
     def __post_init__(self) -> None:
         checks = (
@@ -75,6 +81,7 @@ class Options:
             ("slice_hz", self.slice_hz > 0),
             ("slice_pixels", 8 <= self.slice_pixels <= 1024),
             ("lesson_hz", self.lesson_hz > 0),
+            ("motion_hz", self.motion_hz > 0),
         )
         for name, ok in checks:
             if not ok:

@@ -192,6 +192,13 @@ def _scenario_sections(
         report["lesson"] = {"steps": sum(s["steps"] for s in taught), "sessions": len(taught)}
         if not report["lesson"]["steps"]:
             failures.append("the lesson scenario's presenter took no step")
+    moved = [s["motion"] for s in sessions.values() if "motion" in s]
+    if moved:
+        counts = ("seeks", "pauses", "plays", "rates", "poses")
+        report["motion"] = {k: sum(s[k] for s in moved) for k in counts}
+        report["motion"].update(duration=max(s["duration"] for s in moved), sessions=len(moved))
+        if not report["motion"]["seeks"]:
+            failures.append("the motion scenario's presenter made no seek")
     for session, s in sorted(sessions.items()):
         if "abuse" in s:
             report["abuse"] = s["abuse"]

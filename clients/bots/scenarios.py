@@ -37,6 +37,7 @@ from clients.bots.bot import Bot, SessionRun
 from clients.bots.isolated import IsolatedBot
 from clients.bots.lesson import lesson
 from clients.bots.metrics import CLOCK, process_cpu_seconds, process_run_delay_seconds
+from clients.bots.motion import motion
 
 GESTURE = 60  # drag frames per gesture (2 s at 30 Hz); each gesture ends with one durable op
 KEEP_ANNOTATIONS = 4  # per editor, far below the scene's cap
@@ -516,4 +517,5 @@ SCENARIOS: dict[str, Scenario] = {
     "abuse": abuse,
     "slices": slices,
     "lesson": lesson,
+    "motion": motion,
 }
