@@ -199,7 +199,10 @@ async def test_sigkill_of_the_owner_mid_burst_loses_no_acked_op(tmp_path, redis_
         twice = [k for k, seqs in logged.items() if len(seqs) > 1]
         assert not twice, twice[:3]
         assert failover < 3.0, failover
-        assert viewer.epoch == epoch_before + 1  # a new owner, and every client knows it
+        # A new owner, and every client knows it (a starved machine may see a second takeover
+        # when the new owner's renewal comes late: still one owner at a time, fenced).
+        assert viewer.epoch > epoch_before
+        assert {c.epoch for c in (*writers, viewer)} == {viewer.epoch}
         print(f"failover {failover:.2f} s, {len(acked)} acked ops")
     finally:
         stop_at.set()

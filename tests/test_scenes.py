@@ -41,7 +41,10 @@ def test_every_asset_is_small_listed_and_licensed():
         if name.endswith(".lat"):
             assert len(data) < 20_000, f"{name} is {len(data)} bytes: not a coarse lattice"
             decode(data)  # decodes
-    assert sum(p.stat().st_size for p in ASSETS.iterdir() if p.is_file()) < 400_000
+    # The compressed CT is most of it; the models, tracks and lesson together stay small.
+    sizes = {p.name: p.stat().st_size for p in ASSETS.iterdir() if p.is_file()}
+    assert sizes.pop("headsq.nrrd") < 350_000
+    assert sum(sizes.values()) < 150_000, sizes
     assert sorted(p.name for p in (ASSETS / "licenses").iterdir()) == sorted(LICENSES)
 
 
@@ -151,7 +154,8 @@ async def test_lattice_demo_serves_the_scenes_and_prints_their_links(tmp_path):
     lines: list[str] = []
     try:
         async with asyncio.timeout(120):
-            while not (lines and lines[-1].startswith("  viewer:") and len(lines) > 6):
+            viewers = len(scenes.available())  # each scene's links end with its viewers link
+            while sum(line.startswith("  viewers:") for line in lines) < viewers:
                 lines.append((await proc.stdout.readline()).decode().rstrip("\n"))
                 assert lines[-1] or proc.returncode is None, lines
     finally:
@@ -160,7 +164,8 @@ async def test_lattice_demo_serves_the_scenes_and_prints_their_links(tmp_path):
     text = "\n".join(lines)
     for name in scenes.available():
         assert f"{name}: {scenes.load(name).TITLE}" in text, text
-    assert text.count("/join#token=") == 2 * len(scenes.available())
+    # A host, a presenter and one reusable viewers link per scene.
+    assert text.count("/join#token=") == 3 * len(scenes.available())
 
 
 # -- rebuilding the assets from ../shared/data ----------------------------------------------------

@@ -36,7 +36,7 @@ async def jaw(browser, tmp_path_factory):
     errors: list[str] = []
     pages = []
     for role in ("presenter", "viewer"):
-        page = await browser.new_page(viewport={"width": 720, "height": 520})
+        page = await browser.new_page(viewport={"width": 960, "height": 560})  # panel beside
         page.on("pageerror", lambda exc: errors.append(str(exc)))
         await page.goto(running.server.link(signer.mint(session, role, name=role)))
         await until(
@@ -132,13 +132,15 @@ async def test_both_pages_draw_the_servers_trails(jaw):
             times, points = trail_path(scene, trail_id)
             assert trail["times"] == times.tolist()
             assert np.abs(np.array(trail["points"]) - points.ravel()).max() < 1e-9
-    yellow = np.array([255, 199, 26])  # the incisor's trail, (1.0, 0.78, 0.1)
     counts = []
     for page in (presenter, viewer):
         await page.evaluate(f"window.latticeApp.lookAt({SIDE[0]}, {SIDE[1]})")
         await page.wait_for_timeout(300)
         shot = await _canvas(page)
-        counts.append(int((np.abs(shot.astype(int) - yellow).max(axis=2) < 30).sum()))
+        # The incisor's trail, (1.0, 0.78, 0.1) lit: yellow, which neither the ivory bone,
+        # the white teeth, the pink nor the light blue condyle trails are.
+        r, g, b = (shot[..., c].astype(int) for c in range(3))
+        counts.append(int(((r > 200) & (g > 150) & (b < 130)).sum()))
     assert min(counts) > 40, counts  # the incisal path, over the bone, on both pages
     assert await viewer.evaluate("document.querySelector('input[value=trail]').disabled")
 

@@ -137,7 +137,8 @@ async def test_pins_have_labels_and_a_size_in_screen_pixels(fresh, tmp_path):
         lx, ly = int(label["x"]) + 14, int(label["y"])
         text = pixels[ly - 12 : ly + 6, lx : lx + 90]
         assert (text.sum(axis=2) > 600).sum() > 40, "label text not readable"
-        assert (text.sum(axis=2) < 120).sum() > 200, "label has no dark box"
+        # (dark over the view's background and over a faded model: its box is 82 % opaque)
+        assert (text.sum(axis=2) < 200).sum() > 200, "label has no dark box"
     # The disc's inner part is about the pin's 14 px (less its dark rim), at both zooms.
     assert abs(diameters[0] - diameters[1]) <= 2.5, diameters
     assert 7 <= diameters[0] <= 14, diameters

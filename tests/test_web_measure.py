@@ -6,6 +6,7 @@ pages on a live server (tests/ux_support.py)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 
@@ -74,10 +75,16 @@ async def drawn_middle(page, anchors) -> list[float]:
 async def test_distance_and_angle_from_clicks_match_the_core_and_sync(fresh, tmp_path):
     conf = fresh
     p, v = conf.presenter, conf.viewer
-    spots = []
-    for fx in (0.3, 0.5, 0.7):
-        x, y, hit = await find_pick(p, "mandible", [(fx, fy / 100) for fy in range(45, 80, 2)])
-        spots.append((x, y, ["mandible", hit["patch"], hit["u"], hit["v"]]))
+    # Three points across the mandible, wherever the first view framed it: the leftmost,
+    # middle and rightmost columns of the view where a click lands on it.
+    found = []
+    for fx in range(20, 81, 4):
+        with contextlib.suppress(AssertionError):
+            grid = [(fx / 100, fy / 100) for fy in range(45, 80, 2)]
+            x, y, hit = await find_pick(p, "mandible", grid)
+            found.append((x, y, ["mandible", hit["patch"], hit["u"], hit["v"]]))
+    assert len(found) >= 3, found
+    spots = [found[0], found[len(found) // 2], found[-1]]
     # Two clicks with the Distance tool, three with the Angle tool.
     await p.check("input[name=tool][value=distance]")
     for x, y, _ in spots[:2]:

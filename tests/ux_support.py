@@ -25,10 +25,10 @@ from PIL import Image
 
 from lattice_core.demo import demo_model
 from lattice_core.mesh import LatticeMesh
+from lattice_testkit.shapes import icosphere
 from lattice_testkit.web import WEB
 from session.demo import GENERATED_HINGE, Hinge, jaw_track
 from session.server import ServerConfig, start_server
-from tests.shapes import icosphere
 
 SESSION = "ux"
 BACKGROUND = np.array([0x20, 0x24, 0x2B])

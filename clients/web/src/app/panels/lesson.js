@@ -25,7 +25,6 @@ function showCamera(app, camera) {
   const viewer = app.viewer;
   const cam = viewer.camera;
   viewer.framed = true; // models that load later keep the lesson's view
-  app.eph.applyingCamera = true;
   cam.position.fromArray(camera.eye);
   cam.up.fromArray(camera.up);
   cam.fov = camera.fov;
@@ -35,7 +34,6 @@ function showCamera(app, camera) {
   cam.updateProjectionMatrix();
   viewer.orbit.target.fromArray(camera.target);
   viewer.orbit.update();
-  app.eph.applyingCamera = false;
   viewer.render();
 }
 
