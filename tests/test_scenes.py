@@ -123,12 +123,10 @@ def _lattice(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     )
 
 
-def test_a_scene_that_does_not_exist_yet_is_named_and_refused():
-    if "lesson" in scenes.available():
-        pytest.skip("the lesson scene exists")
-    result = _lattice("demo", "--scene", "lesson", "--port", "0")
+def test_an_unknown_scene_is_named_and_refused():
+    result = _lattice("demo", "--scene", "skull", "--port", "0")
     assert result.returncode == 2
-    assert "lattice: error: scene 'lesson' is not built yet" in result.stderr
+    assert "invalid choice: 'skull'" in result.stderr
     result = _lattice("serve", "--scene", "ct", "--port", "0")
     assert result.returncode == 2 and "--scene needs --demo" in result.stderr
 

@@ -187,11 +187,16 @@ async def test_the_ct_scenes_models_meet_the_scenes_slices_within_a_voxel(
     """Every crossing of the skin within a voxel; of the bone's, 99 % within a voxel and all
     within a voxel and a half: its conversion (0.1 % RMS, which bounds the mean distance, not
     the largest) leaves a few crossings on the thin plates near the jaw joints 1.4 voxels off."""
+    lat = (ASSETS / asset).read_bytes()
+    # The scan's reconstruction (scenes/build_assets.py; `make assets-check` rebuilds it from
+    # ../shared/data): a closed lattice of a few KB in the scan's world coordinates (mm).
+    mesh = decode(lat)
+    assert not mesh.topology.edge_boundary.any() and len(lat) < 20_000
+    assert np.linalg.norm(np.ptp(mesh.vertices, axis=0)) > 200
     running = await serve(tmp_path)
     try:
         info = await _upload(running, ASSETS / "headsq.nrrd", "format=nrrd")
         # A head is not symmetric from crown to chin: rows upside down must be caught.
-        lat = (ASSETS / asset).read_bytes()
         await _check(running, info, lat, level, ("shift", "flip"), share, worst_allowed=1.5)
     finally:
         await running.stop()

@@ -66,19 +66,3 @@ def test_three_slice_mr_geometry_and_refusal(shared_data):
     assert dense.info["mesh"]["closed"] and dense.info["slices"] == 3
     lo, hi = dense.info["bounds_mm"]
     assert lo[2] == pytest.approx(-18.0) and hi[2] == pytest.approx(18.0)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("level", [500, 1150], ids=["skin", "bone"])
-def test_headsq_gives_skin_and_bone_lattice_models(headsq, level):
-    from lattice_core.codec import decode
-    from lattice_core.volume.reconstruct import reconstruct_with_report
-
-    result = reconstruct_with_report(headsq, threshold=level, tolerance=0.002)
-    mesh = result.mesh
-    assert not mesh.topology.edge_boundary.any()  # a closed lattice
-    assert len(result.data) < 8192  # a head travels in a few KB
-    assert decode(result.data).n_vertices == mesh.n_vertices
-    # the rounded lattice follows the iso-surface to the asked RMS
-    assert result.report.rel_rms <= 0.002
-    assert result.report.diagonal > 200  # mm: the model stays in the scan's world coordinates
