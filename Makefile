@@ -19,8 +19,11 @@ UV = $(shell command -v uv 2>/dev/null || echo $(VENV)/bin/uv)
 
 .PHONY: test test-fast demo assets assets-check lint format bench venv install web lock
 
+# The tests that only compute run on every core first; the rest, which time latencies and
+# failovers, then run alone (tests/conftest.py COMPUTE_FILES).
 test: install web lint
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -m compute -n auto $(PYTEST_ARGS)
+	$(PY) -m pytest -m "not compute" $(PYTEST_ARGS)
 
 test-fast: install
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)

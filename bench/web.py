@@ -6,21 +6,22 @@ Prints three tables (and writes bench/out/web_delivery.png):
    every render vertex) of the demo model and of 1,000-face quad and triangle lattices at
    n = 4, 8, 16, in Chromium (clients/web/test/bench.html) and in the Python core
    (LatticeSurface.with_vertices + tessellate with the cached plan); median of 15 passes;
-2. delivery (issue 20): the conference view of the demo session (``lattice serve --demo``'s
-   models, made by session/demo.py) loaded over links emulated through the DevTools protocol
-   (``Network.emulateNetworkConditions``), cold (cache disabled) and warm (a reload), beside
-   the peer: the same models exported by ``lattice export`` as glTF, Draco-compressed with
-   DracoPy, in a minimal three.js page (GLTFLoader, DRACOLoader with the decoder of the three
-   package, built and precompressed as the view is; clients/web/test/peer.js). Bytes as the
-   browser receives them (HTTP as transferred, WebSocket frames), requests that reached the
-   network, and time to the first frame that shows every model (the page's own clock from its
-   navigation start), median of ``--repeat`` loads;
+2. delivery (issue 20): the conference view of a demo scene (``--anatomy``, by default the jaw
+   scene of ``lattice demo``: mandible, maxilla and upper teeth of real anatomy) loaded over
+   links emulated through the DevTools protocol (``Network.emulateNetworkConditions``), cold
+   (cache disabled) and warm (a reload), beside the peer: the same models exported by ``lattice
+   export`` as glTF, Draco-compressed with DracoPy, in a minimal three.js page (GLTFLoader,
+   DRACOLoader with the decoder of the three package, built and precompressed as the view is;
+   clients/web/test/peer.js). Bytes as the browser receives them (HTTP as transferred,
+   WebSocket frames), requests that reached the network, and time to the first frame that shows
+   every model (the page's own clock from its navigation start), median of ``--repeat`` loads;
 3. the built files (clients/web/dist/build.json): bytes, gzip and brotli.
 
 Targets (issue 6, issue 20): warm n = 8 of the 1,000-face lattice under 10 ms; at 2 Mbit/s and
 150 ms, cold: every demo model shown within 2.5 s and under 250 KB on the wire; warm: within 1 s.
 
-    .venv/bin/python bench/web.py [--data DIR] [--repeat 3] [--anatomy phantom|generated]
+    .venv/bin/python bench/web.py [--data DIR] [--repeat 3]
+                                  [--anatomy jaw|ct|lesson|phantom|generated]
                                   [--delivery-only]
 
 ``--data`` keeps the demo session (the phantom's models take a minute or two to reconstruct
@@ -296,13 +297,17 @@ def summary(runs: list[Delivery]) -> tuple[int, int, float, float, list[float]]:
 
 
 async def delivery_table(browser, data: Path, anatomy: str, repeat: int, out: Path) -> None:
+    from scenes.stage import build_scene
     from session.demo import setup_demo
     from session.server import ServerConfig, start_server
 
     running = await start_server(ServerConfig(data))
     peer_runner = None
     try:
-        session = await setup_demo(running.server, anatomy=anatomy)
+        if anatomy in ("phantom", "generated"):
+            session = await setup_demo(running.server, anatomy=anatomy)
+        else:
+            session = await build_scene(running.server, anatomy)
         room = await running.server.room(session)
         shas = sorted({node.model for node in room.scene.nodes.values()})
         work = Path(tempfile.mkdtemp())
@@ -448,7 +453,13 @@ async def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, help="data folder kept for the demo session")
     parser.add_argument("--repeat", type=int, default=3, help="loads per delivery row")
-    parser.add_argument("--anatomy", choices=("phantom", "generated"), default="phantom")
+    parser.add_argument(
+        "--anatomy",
+        choices=("jaw", "ct", "lesson", "phantom", "generated"),
+        default="jaw",
+        help="the session loaded: a demo scene (real anatomy, scenes/), or the tests' generated "
+        "session (the head phantom's models or the generated jaw)",
+    )
     parser.add_argument("--delivery-only", action="store_true", help="skip the other tables")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out", help="PNG folder")
     args = parser.parse_args()
