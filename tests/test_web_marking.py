@@ -5,6 +5,7 @@ server whose session has a faded skin sphere around the mandible (tests/ux_suppo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 
@@ -147,13 +148,17 @@ async def test_pins_have_labels_and_a_size_in_screen_pixels(fresh, tmp_path):
     )
 
 
-async def line_of_picks(page, xs) -> list[list]:
-    """Incision points [patch, u, v] on the mandible at view fractions xs (the first height
-    from the middle down where each picks the mandible)."""
+async def mandible_columns(page) -> list[list]:
+    """Incision points [patch, u, v] on the mandible, one per view column (every 2 % of the
+    width, left to right) where a height from the middle down picks it, wherever the first
+    view framed it."""
     points = []
-    for fx in xs:
-        _, _, hit = await find_pick(page, "mandible", [(fx, fy / 100) for fy in range(50, 80, 2)])
-        points.append([hit["patch"], hit["u"], hit["v"]])
+    for fx in range(10, 91, 2):
+        with contextlib.suppress(AssertionError):
+            grid = [(fx / 100, fy / 100) for fy in range(50, 80, 2)]
+            _, _, hit = await find_pick(page, "mandible", grid)
+            points.append([hit["patch"], hit["u"], hit["v"]])
+    assert len(points) >= 10, points
     return points
 
 
@@ -164,8 +169,11 @@ async def test_incision_lines_have_a_pixel_width_and_their_authors_colour(fresh,
     try:
         await until(editor, "window.latticeApp.state().editable")
         # Each line runs across the front of the bone as the pages see it (all of it in view).
-        lines = {"presenter": await line_of_picks(v, (0.42, 0.5, 0.58)),
-                 "editor": await line_of_picks(v, (0.17, 0.21, 0.25))}  # fmt: skip
+        # The presenter's across the middle, the editor's on the left of the bone.
+        columns = await mandible_columns(v)
+        middle = len(columns) // 2
+        lines = {"presenter": [columns[middle + k] for k in (-3, 0, 3)],
+                 "editor": [columns[k] for k in (0, 2, 4)]}  # fmt: skip
         seq = 0
         for page, key in ((p, "presenter"), (editor, "editor")):
             seq = max(

@@ -40,6 +40,7 @@ function extent(app) {
  */
 function place(app, eye, target) {
   const { camera, orbit } = app.viewer;
+  app.viewer.framed = true; // a view chosen here: models that load later do not re-frame it
   camera.position.copy(eye);
   camera.up.set(0, 0, 1);
   orbit.target.copy(target);
