@@ -74,7 +74,7 @@ def _watch_poses(bot: Bot, node: str, stats: dict) -> None:
     bot.client.on("op", on_op)
 
 
-async def work_transport(bot: Bot, hz: float, duration: float, stats: dict, seed: int) -> None:
+async def work_transport(bot: Bot, hz: float, duration: float, stats: dict, seed: float) -> None:
     """Change the transport at ``hz``: seven seeks in ten, then pause, play, rate in turn."""
     rng = random.Random(seed)
     k = 0
