@@ -14,6 +14,11 @@ what the process itself cost when the wall time includes waiting for a core). Ro
 * peers: the bare interpreter (``python -c pass``), ``import numpy``, and trimesh loading and
   summarising the same OBJ file (``trimesh.load``: a mesh library's "info"), measured in the
   same run; the last column is each row's median wall time over trimesh's.
+
+Every command runs as an installed Python runs it: with its byte-code caches. The processes get
+the environment without ``PYTHONDONTWRITEBYTECODE`` (a sandbox may set it, and every import then
+compiles its source again: 0.7 s of the ``lattice info`` row here), and each command runs once
+untimed first, which writes the caches and warms numba's and the OS's.
 """
 
 from __future__ import annotations
@@ -46,13 +51,19 @@ def generated_obj(folder: Path) -> Path:
     return path
 
 
+#: The benchmark's environment: byte-code caches written and used, as on a user's machine.
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def measure(command: list[str], runs: int) -> tuple[float, float]:
-    """Median wall and CPU seconds of ``runs`` fresh processes running ``command``."""
+    """Median wall and CPU seconds of ``runs`` fresh processes running ``command`` (after one
+    untimed run)."""
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=ROOT, env=ENV)
     walls, cpus = [], []
     for _ in range(runs):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=ROOT)
+        subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=ROOT, env=ENV)
         walls.append(time.perf_counter() - t0)
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
@@ -71,7 +82,7 @@ def main() -> None:
             f"round_mesh(load({str(mesh)!r})).tessellate(8)"
         )
         # Once untimed: numba's on-disk cache and the OS file cache are warm for every row.
-        subprocess.run([py, "-c", tessellate], check=True, cwd=ROOT)
+        subprocess.run([py, "-c", tessellate], check=True, cwd=ROOT, env=ENV)
         rows = [
             ("python -c pass (peer)", [py, "-c", "pass"], None),
             ("import numpy (peer)", [py, "-c", "import numpy"], None),

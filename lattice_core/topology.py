@@ -131,14 +131,8 @@ class Topology:
         return self.n_vertices - self.n_edges + self.n_faces
 
     def n_components(self) -> int:
-        import scipy.sparse as sp  # imported on first use: importing topology stays light
-        from scipy.sparse.csgraph import connected_components
-
-        graph = sp.coo_matrix(
-            (np.ones(self.n_edges), (self.edges[:, 0], self.edges[:, 1])),
-            shape=(self.n_vertices, self.n_vertices),
-        )
-        return int(connected_components(graph, directed=False)[0])
+        labels = component_labels(self.n_vertices, self.edges[:, 0], self.edges[:, 1])
+        return len(np.unique(labels))
 
     def boundary_loops(self) -> list[np.ndarray]:
         """Boundary loops as vertex index arrays, in the direction of their boundary half-edges."""
@@ -292,6 +286,32 @@ def build_topology(
     )
 
 
+def component_labels(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n,) the connected component of each of ``n`` nodes joined by the edges ``a[i]-b[i]``,
+    labelled by its smallest node.
+
+    Min-label hooking with full path compression, in numpy (every node's parent is at most the
+    node, so no cycle forms): a few passes over the edges, and no scipy import, which would
+    cost a command such as ``lattice info`` more than the rest of its work.
+    """
+    a = np.asarray(a, dtype=np.int64)
+    b = np.asarray(b, dtype=np.int64)
+    parent = np.arange(n)
+    while True:
+        root_a, root_b = parent[a], parent[b]
+        differ = root_a != root_b
+        if not differ.any():
+            return parent
+        high = np.maximum(root_a, root_b)[differ]
+        low = np.minimum(root_a, root_b)[differ]
+        np.minimum.at(parent, high, low)  # each root hooks under the smallest root it meets
+        while True:
+            jumped = parent[parent]
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
+
+
 def _check_vertex_manifold(he_src, he_next, he_twin, he_prev, n_vertices) -> None:
     """Faces around each vertex must form a single fan (one cycle or one open chain)."""
     # Corner of half-edge h (its source vertex in its face) touches, across edge h, the corner
@@ -299,11 +319,7 @@ def _check_vertex_manifold(he_src, he_next, he_twin, he_prev, n_vertices) -> Non
     h = np.flatnonzero(he_twin >= 0)
     neighbour = he_next[he_twin[h]]
     n = len(he_src)
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    graph = sp.coo_matrix((np.ones(len(h)), (h, neighbour)), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
+    labels = component_labels(n, h, neighbour)
     fans = np.unique(he_src * n + labels)
     fans_per_vertex = np.bincount(fans // n, minlength=n_vertices)
     bad = np.flatnonzero(fans_per_vertex > 1)

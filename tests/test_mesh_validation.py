@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lattice_core import LatticeMesh, LatticeMeshError
 from lattice_core.demo import demo_model
@@ -296,3 +298,32 @@ def test_importing_the_core_imports_nothing_heavy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     heavy, modules = out.stdout.splitlines()
     assert heavy == "" and int(modules) == 1, out.stdout
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(
+    st.integers(1, 300).flatmap(
+        lambda n: st.tuples(
+            st.just(n),
+            st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=400),
+        )
+    )
+)
+def test_component_labels_partition_as_scipy_does(graph):
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from lattice_core.topology import component_labels
+
+    n, edges = graph
+    a = np.array([e[0] for e in edges], dtype=np.int64)
+    b = np.array([e[1] for e in edges], dtype=np.int64)
+    labels = component_labels(n, a, b)
+    count, reference = connected_components(
+        sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False
+    )
+    # The same partition, each part labelled by its smallest node.
+    assert len(set(zip(labels.tolist(), reference.tolist(), strict=True))) == count
+    assert len(np.unique(labels)) == count
+    for label in np.unique(labels):
+        assert label == np.flatnonzero(labels == label).min()
