@@ -721,7 +721,7 @@ async def test_motion_transport_changes_reach_every_bot(server, tmp_path):
     # The demo's real track (81 keyframes, 0.8 s), sent as a TRACK.json is: track.add+extend.
     from scenes.stage import ASSETS
 
-    options = {"motion_hz": 6.0, "track_file": ASSETS / "jaw_hingeopenchew.json"}
+    options = {"motion_hz": 6.0, "track_file": str(ASSETS / "jaw_hingeopenchew.json")}
     report = (await run(config(server, "motion", 6, 2.0, options=options))).report
     assert report["passed"], report["failures"]
     assert report["converged"] is True and report["errors"] == 0 and report["gaps"] == 0

@@ -42,7 +42,7 @@ _OPTION_FLAGS = (
     ("--slice-pixels", int, "in-plane samples of the slices scenario's volume (default 256)"),
     ("--lesson-hz", float, "steps per second of the lesson scenario's presenter (default 2)"),
     ("--motion-hz", float, "transport changes per second of the motion scenario (default 2)"),
-    ("--track-file", Path, "TRACK.json the motion scenario plays (default: the run's jaw track)"),
+    ("--track-file", str, "TRACK.json the motion scenario plays (default: the run's jaw track)"),
 )
 
 

@@ -29,13 +29,13 @@ RATES = (0.25, 0.5, 1.0)
 INCISAL_POINT = [-0.08, -45.96, 41.93]
 
 
-def _track_op(track_file: Path | None, node: str) -> dict | None:
+def _track_op(track_file: str | None, node: str) -> dict | None:
     """The ``track.add`` op of ``track_file`` on ``node`` (None: keep the run's jaw track)."""
     if track_file is None:
         return None
     from clients.tracks import read_track_file
 
-    return {**read_track_file(track_file), "track": "recorded", "node": node}
+    return {**read_track_file(Path(track_file)), "track": "recorded", "node": node}
 
 
 async def _install(run: SessionRun, presenter: Bot, node: str) -> str:

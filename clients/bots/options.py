@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 # Option defaults that differ per scenario (the slow reader needs a stream it cannot keep up
 # with); an explicit option always wins.
@@ -59,7 +58,7 @@ class Options:
     slice_pixels: int = 256
     lesson_hz: float = 2.0
     motion_hz: float = 2.0
-    track_file: Path | None = None
+    track_file: str | None = None
 
     def __post_init__(self) -> None:
         checks = (
