@@ -12,6 +12,7 @@ from session.ops import OpRejected, validate
 from session.optypes.lesson import MAX_STEPS, lesson_of
 from session.scene import EMPTY_SCENE, apply, authorize, encode_scene, scene_from_wire, scene_hash
 from session.state import playback_position, scene_to_wire
+from tests.test_scene import assert_rejected
 
 SHA = "ab" * 32
 INFO = {"n_vertices": 10, "n_edges": 20, "n_patches": 30}
@@ -331,12 +332,7 @@ REJECTIONS = [
 )
 def test_rejections(op, code, text):
     log = base_log()
-    before = encode_scene(log.scene)
-    with pytest.raises(OpRejected) as info:
-        apply(log.scene, log.stamp(op))
-    assert info.value.code == code
-    assert text in info.value.message, info.value.message
-    assert encode_scene(log.scene) == before  # nothing changed
+    assert_rejected(log, log.stamp(op), code, text)
 
 
 def test_at_is_set_by_the_server():

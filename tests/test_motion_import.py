@@ -387,3 +387,29 @@ def test_nearest_rotation_and_quaternions_agree_with_scipy():
     assert (q[:, 0] >= 0).all()
     assert np.allclose(np.abs(np.einsum("ij,ij->i", q, xyzw[:, [3, 0, 1, 2]])), 1.0)
     assert np.abs(rotation_matrices(q) - fixed).max() < 1e-14
+
+
+def test_cli_plot_draws_the_paths_of_points_as_a_png(tmp_path):
+    from PIL import Image
+
+    times, matrices = hinge_motion(100)
+    write_raw(tmp_path / "jaw.raw", times, matrices, decimals=2)
+    track = tmp_path / "track.json"
+    assert _lattice("track", "import", str(tmp_path / "jaw.raw"), "-o", str(track)).returncode == 0
+    png = tmp_path / "paths.png"
+    done = _lattice(
+        "track", "plot", str(track), "-o", str(png), "--point", "incisor=0,-45,40",
+        "--point", "condyle=50,30,80", "--anterior", "0,-1,0", "--up", "0,0,1",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "incisor, condyle" in done.stdout + done.stderr
+    image = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    height, width, _ = image.shape
+    assert width > 2.5 * height  # the sagittal plane, the frontal plane, distance over time
+    # Each point's path in its own colour (matplotlib's first two), in every panel.
+    for colour in ((31, 119, 180), (255, 127, 14)):
+        near = np.abs(image - colour).max(axis=2) < 40
+        thirds = [near[:, k * width // 3 : (k + 1) * width // 3].sum() for k in range(3)]
+        assert min(thirds) > 50, (colour, thirds)
+    bad = _lattice("track", "plot", str(track), "-o", str(png), "--point", "incisor=0,0")
+    assert bad.returncode == 2 and "--point" in bad.stderr

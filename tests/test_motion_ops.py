@@ -33,7 +33,7 @@ from session.store import SqliteOpLog
 from session.timeline import node_matrix
 from session.trails import MAX_TRAIL_SAMPLES, TRAIL_GRID, trail_path, trail_times
 from tests.server_support import mint, serve, upload
-from tests.test_scene import SHA, Log, base_log
+from tests.test_scene import SHA, Log, assert_rejected, base_log
 
 
 def hinge(count: int, step: float, start: float = 0.0) -> tuple[list[float], list[list[float]]]:
@@ -213,12 +213,7 @@ REJECTIONS = [
 )
 def test_rejections(op, code, text):
     log = motion_log()
-    before = encode_scene(log.scene)
-    with pytest.raises(OpRejected) as info:
-        apply(log.scene, log.stamp(op))
-    assert info.value.code == code
-    assert text in info.value.message, info.value.message
-    assert encode_scene(log.scene) == before  # nothing changed
+    assert_rejected(log, log.stamp(op), code, text)
 
 
 def test_extend_appends_within_the_scene_budget():

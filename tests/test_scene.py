@@ -502,8 +502,14 @@ REJECTIONS = [
 )
 def test_rejections(op, code, text):
     log = base_log()
-    before = encode_scene(log.scene)
     record = log.stamp(op) if isinstance(op, dict) and isinstance(op.get("type"), str) else op
+    assert_rejected(log, record, code, text)
+
+
+def assert_rejected(log: Log, record, code: str, text: str) -> None:
+    """Applying ``record`` to the log's scene is refused with ``code`` and a message holding
+    ``text``, and changes nothing (the rejection tables of every op module use it)."""
+    before = encode_scene(log.scene)
     with pytest.raises(OpRejected) as info:
         apply(log.scene, record)
     assert info.value.code == code

@@ -14,6 +14,7 @@ from session.ops import OpRejected, validate
 from session.optypes.volumes import CT_PRESETS, Slice, volumes
 from session.scene import EMPTY_SCENE, apply, authorize, encode_scene, scene_from_wire, scene_hash
 from session.state import scene_to_wire
+from tests.test_scene import assert_rejected
 
 SHA = "ab" * 32
 AFFINE = [2.0, 0, 0, -50.0, 0, 2.0, 0, -60.0, 0, 0, 3.0, -70.0, 0, 0, 0, 1]
@@ -145,12 +146,7 @@ REJECTIONS = [
 )
 def test_rejections(op, code, text):
     log = base_log()
-    before = encode_scene(log.scene)
-    with pytest.raises(OpRejected) as info:
-        apply(log.scene, log.stamp(op))
-    assert info.value.code == code
-    assert text in info.value.message, info.value.message
-    assert encode_scene(log.scene) == before  # nothing changed
+    assert_rejected(log, log.stamp(op), code, text)
 
 
 def test_volume_info_is_set_by_the_server_only():

@@ -10,20 +10,18 @@ import json
 import msgpack
 import numpy as np
 import pytest
-import pytest_asyncio
 
 from lattice_core.demo import demo_model
 from session.scene import scene_hash
 from tests.ux_support import (
     IDENTITY,
     OFFSET,
+    conference_fixtures,
     find_pick,
-    reset_scene,
     screenshot,
     settle,
     synced,
     until,
-    ux_pages,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
@@ -31,23 +29,7 @@ pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
 APP = "window.latticeApp"
 
 
-@pytest_asyncio.fixture(scope="module", loop_scope="session")
-async def conf(browser, tmp_path_factory):
-    pages = await ux_pages(browser, tmp_path_factory, "editing")
-    pages.presenter = await pages.open(pages.link("presenter", name="Dr. Presenter"))
-    pages.viewer = await pages.open(pages.link("viewer", name="Dr. Viewer"))
-    try:
-        yield pages
-    finally:
-        await pages.close()
-
-
-@pytest_asyncio.fixture(loop_scope="session")
-async def fresh(conf):
-    seq = await reset_scene(conf.presenter)
-    await synced([conf.presenter, conf.viewer], seq)
-    yield conf
-    assert conf.errors == [], conf.errors
+conf, fresh = conference_fixtures("editing")
 
 
 def apply_rows(rows: list[float], point) -> np.ndarray:

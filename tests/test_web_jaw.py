@@ -93,10 +93,11 @@ async def test_both_pages_show_the_same_pose_at_the_same_shared_time(jaw):
         worst_server,
         worst_frame,
     )
-    # The pose moves: the matrices at two shared times a quarter second apart differ.
+    # The pose moves: over one loop (3.2 s of shared time at a quarter speed; the last quarter
+    # of the motion is at rest) the matrices a quarter second apart differ somewhere.
     t = await viewer.evaluate("window.latticeApp.serverTime()")
-    moved = np.abs(node_matrix(scene, "mandible", t) - node_matrix(scene, "mandible", t + 0.25))
-    assert moved.max() > 0.01
+    poses = np.array([node_matrix(scene, "mandible", t + 0.25 * k) for k in range(14)])
+    assert np.abs(np.diff(poses, axis=0)).max() > 0.01
 
 
 async def test_a_seek_pauses_both_pages_on_the_same_pose(jaw):

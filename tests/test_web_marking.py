@@ -11,17 +11,15 @@ import math
 
 import numpy as np
 import pytest
-import pytest_asyncio
 
 from tests.ux_support import (
+    conference_fixtures,
     find_pick,
     near_colour,
-    reset_scene,
     screenshot,
     settle,
     synced,
     until,
-    ux_pages,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
@@ -36,23 +34,7 @@ async def run(page, *calls: str) -> int:
     return await page.evaluate(f"(async () => {{ let r; {body}return r; }})()")
 
 
-@pytest_asyncio.fixture(scope="module", loop_scope="session")
-async def conf(browser, tmp_path_factory):
-    pages = await ux_pages(browser, tmp_path_factory, "marking")
-    pages.presenter = await pages.open(pages.link("presenter", name="Dr. Presenter"))
-    pages.viewer = await pages.open(pages.link("viewer", name="Dr. Viewer"))
-    try:
-        yield pages
-    finally:
-        await pages.close()
-
-
-@pytest_asyncio.fixture(loop_scope="session")
-async def fresh(conf):
-    seq = await reset_scene(conf.presenter)
-    await synced([conf.presenter, conf.viewer], seq)
-    yield conf
-    assert conf.errors == [], conf.errors
+conf, fresh = conference_fixtures("marking")
 
 
 async def test_clicks_pass_through_the_faded_skin_to_the_bone(fresh, tmp_path):

@@ -12,21 +12,19 @@ import math
 
 import numpy as np
 import pytest
-import pytest_asyncio
 
 from lattice_core import codec
 from lattice_core.demo import demo_model
 from lattice_core.surface import round_mesh
 from tests.ux_support import (
     OFFSET,
+    conference_fixtures,
     find_pick,
     near_colour,
-    reset_scene,
     screenshot,
     settle,
     synced,
     until,
-    ux_pages,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
@@ -35,23 +33,7 @@ APP = "window.latticeApp"
 MEASURE_RGB = (0, 229, 255)
 
 
-@pytest_asyncio.fixture(scope="module", loop_scope="session")
-async def conf(browser, tmp_path_factory):
-    pages = await ux_pages(browser, tmp_path_factory, "measure")
-    pages.presenter = await pages.open(pages.link("presenter", name="Dr. Presenter"))
-    pages.viewer = await pages.open(pages.link("viewer", name="Dr. Viewer"))
-    try:
-        yield pages
-    finally:
-        await pages.close()
-
-
-@pytest_asyncio.fixture(loop_scope="session")
-async def fresh(conf):
-    seq = await reset_scene(conf.presenter)
-    await synced([conf.presenter, conf.viewer], seq)
-    yield conf
-    assert conf.errors == [], conf.errors
+conf, fresh = conference_fixtures("measure")
 
 
 async def exact_points(conf, node: str, anchors) -> np.ndarray:

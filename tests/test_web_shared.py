@@ -10,17 +10,15 @@ import json
 
 import numpy as np
 import pytest
-import pytest_asyncio
 
 from tests.ux_support import (
+    conference_fixtures,
     find_pick,
     near_colour,
-    reset_scene,
     screenshot,
     settle,
     synced,
     until,
-    ux_pages,
     view_box,
 )
 
@@ -29,25 +27,7 @@ pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
 APP = "window.latticeApp"
 
 
-@pytest_asyncio.fixture(scope="module", loop_scope="session")
-async def conf(browser, tmp_path_factory):
-    pages = await ux_pages(browser, tmp_path_factory, "shared")
-    pages.presenter_link = pages.link("presenter", name="Dr. Presenter")
-    pages.viewer_link = pages.link("viewer", name="Dr. Viewer")
-    pages.presenter = await pages.open(pages.presenter_link)
-    pages.viewer = await pages.open(pages.viewer_link)
-    try:
-        yield pages
-    finally:
-        await pages.close()
-
-
-@pytest_asyncio.fixture(loop_scope="session")
-async def fresh(conf):
-    seq = await reset_scene(conf.presenter)
-    await synced([conf.presenter, conf.viewer], seq)
-    yield conf
-    assert conf.errors == [], conf.errors
+conf, fresh = conference_fixtures("shared")
 
 
 async def test_every_page_shows_the_committed_playback_rate(fresh):

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import pytest_asyncio
 from PIL import Image
 
 from lattice_core.demo import demo_model
@@ -255,3 +256,32 @@ class LoopbackProxy:
         if self.server is not None:
             self.server.close()
             await self.server.wait_closed()
+
+
+def conference_fixtures(name: str):
+    """The fixtures of a module of two-page tests: ``conf``, the module's conference (a
+    presenter page and a viewer page on a server of its own, the pages' links kept as
+    ``presenter_link`` and ``viewer_link``), and ``fresh``, the same with the scene reset
+    before each test and no page error after it. A module takes them as
+    ``conf, fresh = conference_fixtures("name")``."""
+
+    @pytest_asyncio.fixture(scope="module", loop_scope="session")
+    async def conf(browser, tmp_path_factory):
+        pages = await ux_pages(browser, tmp_path_factory, name)
+        pages.presenter_link = pages.link("presenter", name="Dr. Presenter")
+        pages.viewer_link = pages.link("viewer", name="Dr. Viewer")
+        pages.presenter = await pages.open(pages.presenter_link)
+        pages.viewer = await pages.open(pages.viewer_link)
+        try:
+            yield pages
+        finally:
+            await pages.close()
+
+    @pytest_asyncio.fixture(loop_scope="session")
+    async def fresh(conf):
+        seq = await reset_scene(conf.presenter)
+        await synced([conf.presenter, conf.viewer], seq)
+        yield conf
+        assert conf.errors == [], conf.errors
+
+    return conf, fresh
