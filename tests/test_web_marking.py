@@ -222,10 +222,16 @@ async def test_marks_are_selected_edited_deleted_and_flown_to_from_the_list(fres
     # The list item flies the camera to the mark and selects it.
     await p.click(f"#annotations button.mark[data-mark={json.dumps(ann['id'])}]")
     await until(p, f"window.latticeApp.state().selection === {json.dumps(ann['id'])}")
-    await p.wait_for_timeout(600)  # the flight takes 350 ms
-    target = np.array((await p.evaluate("window.latticeApp.state().camera"))["target"])
+    # The flight takes 350 ms of page time; under software rendering its last frame may come
+    # later, so wait for the target to arrive within 1 % of the model's size.
     exact = await p.evaluate("window.latticeApp.surfacePoint('mandible', 120, 0.5, 0.5)")
-    assert np.linalg.norm(target - np.array(exact["exact"])) < 0.01 * exact["diagonal"]
+    arrived = (
+        "(() => { const t = window.latticeApp.state().camera.target;"
+        f" const e = {json.dumps(exact['exact'])};"
+        " return Math.hypot(t[0] - e[0], t[1] - e[1], t[2] - e[2]); })()"
+        f" < {0.01 * exact['diagonal']}"
+    )
+    await until(p, arrived, 10)
     # Viewers may not change what the presenter made: no Edit or Delete for them.
     assert await v.evaluate("document.querySelectorAll('#annotations button').length") == 2
     # Edit the pin's text from the list.
