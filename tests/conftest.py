@@ -60,5 +60,7 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
-# The session-wide headless Chromium shared by every browser test (tests/web_support.py).
+# The session-wide headless Chromium shared by every browser test (tests/web_support.py), and
+# the server fixtures many modules use (tests/server_support.py; a module may define its own).
+from tests.server_support import demo_lat, http, running  # noqa: E402, F401
 from tests.web_support import browser  # noqa: E402, F401

@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 
 import aiohttp
+import pytest
+import pytest_asyncio
 
 from clients.client import SessionClient
 from session.protocol import decode_server_frame, encode_frame
@@ -163,3 +165,27 @@ async def spawn_server(
     line = (await asyncio.wait_for(proc.stdout.readline(), 30)).decode()
     assert "listening on" in line, line + (await proc.stderr.read()).decode()
     return proc, line.split("listening on ")[1].split()[0]
+
+
+# -- fixtures the server tests share (a module imports the ones it uses by name) -------------
+@pytest.fixture(scope="module")
+def demo_lat() -> bytes:
+    """The generated demo jaw as .lat bytes."""
+    from lattice_core.codec import encode
+    from lattice_core.demo import demo_model
+
+    return encode(demo_model())
+
+
+@pytest_asyncio.fixture
+async def running(tmp_path):
+    """A server on a free loopback port with a fresh data dir (:func:`serve`)."""
+    server = await serve(tmp_path)
+    yield server
+    await server.stop()
+
+
+@pytest_asyncio.fixture
+async def http():
+    async with aiohttp.ClientSession() as session:
+        yield session

@@ -22,7 +22,6 @@ import time
 import aiohttp
 import msgpack
 import pytest
-import pytest_asyncio
 
 from clients.bots.throttle import ThrottledProxy
 from clients.client import SessionClient
@@ -33,27 +32,6 @@ from session.protocol import Limits, encode_frame
 from session.server import ServerConfig
 from tests.memory import MB, current_rss, peak_rss, reset_peak_rss
 from tests.server_support import AckProbe, Raw, mint, serve, spawn_server, upload
-
-
-@pytest.fixture(scope="module")
-def demo_lat() -> bytes:
-    from lattice_core.codec import encode
-    from lattice_core.demo import demo_model
-
-    return encode(demo_model())
-
-
-@pytest_asyncio.fixture
-async def running(tmp_path):
-    server = await serve(tmp_path)
-    yield server
-    await server.stop()
-
-
-@pytest_asyncio.fixture
-async def http():
-    async with aiohttp.ClientSession() as session:
-        yield session
 
 
 def bearer(token: str) -> dict:

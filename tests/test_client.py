@@ -24,14 +24,6 @@ from session.protocol import Limits
 from session.server import ServerConfig, start_server
 
 
-@pytest.fixture(scope="module")
-def demo_lat() -> bytes:
-    from lattice_core.codec import encode
-    from lattice_core.demo import demo_model
-
-    return encode(demo_model())
-
-
 async def serve(data: Path, port: int = 0, **config):
     limits = Limits(rate=100_000.0, burst=100_000)
     running = await start_server(ServerConfig(data, limits=limits, **config), port=port)

@@ -26,14 +26,6 @@ from session.scene import scene_hash
 from session.server import ServerConfig, start_server
 
 
-@pytest.fixture(scope="module")
-def demo_lat() -> bytes:
-    from lattice_core.codec import encode
-    from lattice_core.demo import demo_model
-
-    return encode(demo_model())
-
-
 def _moved(x: float, y: float = 0.0) -> list[float]:
     t = list(IDENTITY)
     t[3], t[7] = x, y

@@ -9,10 +9,8 @@ import io
 import signal
 import time
 
-import aiohttp
 import msgpack
 import pytest
-import pytest_asyncio
 
 from clients.client import SessionClient
 from session.auth import ADMIN_SESSION, signer_for
@@ -24,28 +22,6 @@ from session.scene import EMPTY_SCENE, apply, scene_from_wire, scene_hash
 from session.store import SqliteOpLog
 from session.timeline import playback_position
 from tests.server_support import Raw, mint, serve, spawn_server, upload
-
-
-@pytest.fixture(scope="module")
-def demo_lat() -> bytes:
-    from lattice_core.codec import encode
-    from lattice_core.demo import demo_model
-
-    return encode(demo_model())
-
-
-@pytest_asyncio.fixture
-async def running(tmp_path):
-    server = await serve(tmp_path)
-    yield server
-    await server.stop()
-
-
-@pytest_asyncio.fixture
-async def http():
-    async with aiohttp.ClientSession() as session:
-        yield session
-
 
 # -- permissions --------------------------------------------------------------------------------
 

@@ -5,12 +5,9 @@ a new trail on the model with the Trail tool. Needs a built client (clients/web/
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 import pytest
 import pytest_asyncio
-from PIL import Image
 
 from lattice_testkit.web import WEB
 from scenes.stage import build_scene
@@ -19,6 +16,7 @@ from session.server import ServerConfig, start_server
 from session.timeline import node_matrix
 from session.trails import trail_path
 from tests.test_web_app import until
+from tests.web_support import canvas_pixels
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.asyncio(loop_scope="session")]
 
@@ -119,10 +117,6 @@ async def test_a_seek_pauses_both_pages_on_the_same_pose(jaw):
         assert np.abs(np.array(frame["matrix"]) - want).max() < 1e-9
 
 
-async def _canvas(page) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(await page.locator("#view").screenshot())))[..., :3]
-
-
 async def test_both_pages_draw_the_servers_trails(jaw):
     running, session, presenter, viewer, _ = jaw
     scene = _scene(running, session)
@@ -137,7 +131,7 @@ async def test_both_pages_draw_the_servers_trails(jaw):
     for page in (presenter, viewer):
         await page.evaluate(f"window.latticeApp.lookAt({SIDE[0]}, {SIDE[1]})")
         await page.wait_for_timeout(300)
-        shot = await _canvas(page)
+        shot = await canvas_pixels(page)
         # The incisor's trail, (1.0, 0.78, 0.1) lit: yellow, which neither the ivory bone,
         # the white teeth, the pink nor the light blue condyle trails are.
         r, g, b = (shot[..., c].astype(int) for c in range(3))

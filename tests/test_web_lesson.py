@@ -6,27 +6,22 @@ from the presenter's view and the lesson is exported and imported again. Needs a
 
 from __future__ import annotations
 
-import io
 import json
 
 import numpy as np
 import pytest
 import pytest_asyncio
-from PIL import Image
 
 from lattice_testkit.web import WEB
 from session.server import ServerConfig, start_server
 from tests.lesson_support import build_lesson
 from tests.test_web_app import until
+from tests.web_support import canvas_pixels
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
 
 #: Tessellation number of both pages: the same n on both (the automatic choice times the page).
 N = 3
-
-
-async def _canvas(page) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(await page.locator("#view").screenshot())))[..., :3]
 
 
 @pytest_asyncio.fixture(scope="module", loop_scope="session")
@@ -90,7 +85,7 @@ async def test_two_pages_walk_the_lesson_step_by_step(pages):
             assert cam["eye"] == pytest.approx(step["camera"]["eye"], abs=1e-6)
             assert cam["target"] == pytest.approx(step["camera"]["target"], abs=1e-6)
             assert cam["fov"] == step["camera"]["fov"]
-        a, b = await _canvas(presenter), await _canvas(viewer)
+        a, b = await canvas_pixels(presenter), await canvas_pixels(viewer)
         diff = np.abs(a.astype(int) - b.astype(int)).max(axis=2)
         assert (diff > 2).mean() < 1e-3, f"step {step['step']}: {(diff > 2).mean():.2%} differ"
         shots.append(a)

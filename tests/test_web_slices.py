@@ -16,6 +16,7 @@ from lattice_core.volume import head_phantom, write_nrrd
 from lattice_testkit.web import WEB
 from session.server import ServerConfig, start_server
 from tests.test_web_app import until
+from tests.web_support import canvas_pixels
 
 pytestmark = [pytest.mark.browser, pytest.mark.asyncio(loop_scope="session")]
 
@@ -32,10 +33,6 @@ async def _loaded(page, axis: str, index: int, window: float) -> None:
         f"['{axis}']; return s && s.index === {index} && s.window === {window} && s.loaded; }})()",
         20,
     )
-
-
-async def _canvas(page) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(await page.locator("#view").screenshot())))[..., :3]
 
 
 @pytest_asyncio.fixture(scope="module", loop_scope="session")
@@ -96,7 +93,7 @@ async def test_both_pages_show_the_presenters_plane_pixel_for_pixel(pages):
         await until(presenter, "window.latticeApp.sceneHash() !== null")
         hashes = [await p.evaluate("window.latticeApp.sceneHash()") for p in (presenter, viewer)]
         assert hashes[0] == hashes[1]
-        a, b = await _canvas(presenter), await _canvas(viewer)
+        a, b = await canvas_pixels(presenter), await canvas_pixels(viewer)
         diff = np.abs(a.astype(int) - b.astype(int))
         assert (diff > 2).mean() < 1e-3, f"{(diff > 2).mean():.2%} of the pixels differ"
         shots.append(a)

@@ -5,10 +5,13 @@ JavaScript port is checked against are frozen in tests/golden/v1 (tests/golden/m
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
+import numpy as np
 import pytest
 import pytest_asyncio
+from PIL import Image
 
 from lattice_testkit.web import CHROMIUM, CHROMIUM_ARGS
 
@@ -28,3 +31,8 @@ async def browser():
             yield instance
         finally:
             await instance.close()
+
+
+async def canvas_pixels(page) -> np.ndarray:
+    """(H, W, 3) uint8 of the conference view's canvas as the page shows it."""
+    return np.asarray(Image.open(io.BytesIO(await page.locator("#view").screenshot())))[..., :3]
